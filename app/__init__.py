@@ -1,0 +1,1 @@
+"""The Lumistage studio and command line."""

@@ -1,0 +1,31 @@
+"""Exceptions that carry a message meant for the user.
+
+Every error a user can cause (a bad file, a missing device, a wrong model) is a
+``LumistageError`` whose ``str`` is one readable line naming what is wrong. The
+command line prints it without a traceback; the studio shows it in its error sink.
+"""
+
+from __future__ import annotations
+
+
+class LumistageError(Exception):
+    """An error with a message for the user."""
+
+
+class FileFormatError(LumistageError):
+    """A file Lumistage reads is malformed: names the file and the field."""
+
+    def __init__(self, path: object, field: str, problem: str) -> None:
+        self.path = str(path)
+        self.field = field
+        self.problem = problem
+        where = f"{self.path}: {field}" if field else self.path
+        super().__init__(f"{where}: {problem}")
+
+
+class DeviceError(LumistageError):
+    """A device (LED controller, camera) failed or stopped answering."""
+
+
+class CancelledError(LumistageError):
+    """A long job was cancelled by the user."""

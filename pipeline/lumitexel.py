@@ -1,0 +1,169 @@
+"""The lumitexel renderer: Eq. 1 and 4 of Kang et al. 2018 for every LED of a rig.
+
+For a point p with local frame (t, b, n) and LED l at x_l with normal n_l,
+
+    m_l = E_l · Ψ_l(cos θ_l) · f(ωi', ωo') · max(0, n·ωi) · max(0, -n_l·ωi) / r²
+
+with ωi = (x_l - x_p) / r, r = |x_l - x_p|, ωo the direction to the camera centre and
+m = 0 where n·ωo <= 0. Batched over points and LEDs in torch; large batches are cut
+into chunks so a 10,240-LED rig never needs more than a bounded amount of memory.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from pipeline.brdf import diffuse_lobe, local_frame, specular_lobe, to_local
+from pipeline.rig import Rig
+
+# Upper bound on points x LEDs evaluated at once (each costs ~100 bytes of temporaries).
+DEFAULT_CHUNK_ELEMENTS = 1 << 22
+_PROFILE_SAMPLES = 257
+
+
+@dataclass(frozen=True)
+class RigTensors:
+    """The parts of a rig the renderer needs, as tensors on one device and dtype."""
+
+    positions: torch.Tensor  # (c, 3) mm
+    normals: torch.Tensor  # (c, 3)
+    power: torch.Tensor  # (c,)
+    camera_position: torch.Tensor  # (3,)
+    profile_table: torch.Tensor | None  # (c, K) Ψ sampled at cos θ = k / (K - 1); None if ≡ 1
+
+    @property
+    def num_leds(self) -> int:
+        return int(self.positions.shape[0])
+
+    @property
+    def device(self) -> torch.device:
+        return self.positions.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.positions.dtype
+
+    @classmethod
+    def from_rig(
+        cls, rig: Rig, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32
+    ) -> RigTensors:
+        def t(a: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(a, dtype=np.float64), device=device).to(dtype)
+
+        table = None
+        if not rig.has_uniform_profile:
+            cos_grid = np.linspace(0.0, 1.0, _PROFILE_SAMPLES)
+            table = t(rig.profile_values(np.broadcast_to(cos_grid[:, None], (_PROFILE_SAMPLES,
+                                                                              rig.num_leds))).T)
+        return cls(t(rig.positions), t(rig.normals), t(rig.power), t(rig.camera.position), table)
+
+    def select(self, leds: torch.Tensor | np.ndarray | slice) -> RigTensors:
+        """The same rig restricted to some LEDs (in the given order)."""
+        idx = leds if isinstance(leds, slice) else torch.as_tensor(leds, device=self.device)
+        table = None if self.profile_table is None else self.profile_table[idx]
+        return RigTensors(self.positions[idx], self.normals[idx], self.power[idx],
+                          self.camera_position, table)
+
+
+def _profile(rig: RigTensors, cos_l: torch.Tensor) -> torch.Tensor:
+    """Ψ_l at cos θ_l (N, c) by linear interpolation in the per-LED table."""
+    assert rig.profile_table is not None
+    k = rig.profile_table.shape[1] - 1
+    x = torch.clamp(cos_l, 0.0, 1.0) * k
+    i0 = torch.clamp(torch.floor(x).long(), max=k - 1)
+    w = x - i0.to(x.dtype)
+    table = rig.profile_table.unsqueeze(0).expand(cos_l.shape[0], -1, -1)
+    v0 = torch.gather(table, 2, i0.unsqueeze(-1)).squeeze(-1)
+    v1 = torch.gather(table, 2, (i0 + 1).unsqueeze(-1)).squeeze(-1)
+    return v0 + w * (v1 - v0)
+
+
+@dataclass(frozen=True)
+class ShadingGeometry:
+    """Per point and LED: local light and view directions and the non-BRDF factor of Eq. 1."""
+
+    wi: torch.Tensor  # (N, c, 3) local light directions
+    wo: torch.Tensor  # (N, 1, 3) local view direction
+    irradiance: torch.Tensor  # (N, c): E_l Ψ_l max(0, n·ωi) max(0, -n_l·ωi) / r²
+
+
+def shading_geometry(
+    rig: RigTensors, position: torch.Tensor, normal: torch.Tensor, tangent: torch.Tensor
+) -> ShadingGeometry:
+    """Geometry of Eq. 1 for points (N, 3) with normals and tangents (N, 3)."""
+    frame = local_frame(normal, tangent)  # (N, 3, 3)
+    d = rig.positions.unsqueeze(0) - position.unsqueeze(1)  # (N, c, 3)
+    r2 = torch.sum(d * d, dim=-1)
+    wi_world = d * torch.rsqrt(r2).unsqueeze(-1)
+    v = rig.camera_position.unsqueeze(0) - position  # (N, 3)
+    wo_world = v / torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    wi = torch.einsum("nij,ncj->nci", frame, wi_world)
+    wo = to_local(frame, wo_world).unsqueeze(1)
+    cos_l = -torch.sum(wi_world * rig.normals.unsqueeze(0), dim=-1)
+    factor = rig.power.unsqueeze(0) * torch.clamp(wi[..., 2], min=0) * torch.clamp(cos_l, min=0)
+    if rig.profile_table is not None:
+        factor = factor * _profile(rig, cos_l)
+    return ShadingGeometry(wi=wi, wo=wo, irradiance=factor / r2)
+
+
+def _as_column(x: torch.Tensor | float, ref: torch.Tensor) -> torch.Tensor:
+    t = torch.as_tensor(x, dtype=ref.dtype, device=ref.device)
+    return t.reshape(-1, 1) if t.ndim else t
+
+
+def lumitexel_terms(
+    rig: RigTensors,
+    position: torch.Tensor,
+    normal: torch.Tensor,
+    tangent: torch.Tensor,
+    alpha_x: torch.Tensor,
+    alpha_y: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(diffuse, specular) lumitexels per unit ρd and ρs, each (N, c): m = ρd·Md + ρs·Ms."""
+    g = shading_geometry(rig, position, normal, tangent)
+    ax = _as_column(alpha_x, position)
+    ay = _as_column(alpha_y, position)
+    diffuse = g.irradiance * diffuse_lobe(g.wi, g.wo)
+    specular = g.irradiance * specular_lobe(g.wi, g.wo, ax, ay)
+    return diffuse, specular
+
+
+def render_lumitexels(
+    rig: RigTensors,
+    position: torch.Tensor,
+    normal: torch.Tensor,
+    tangent: torch.Tensor,
+    rho_d: torch.Tensor,
+    rho_s: torch.Tensor,
+    alpha_x: torch.Tensor,
+    alpha_y: torch.Tensor,
+    chunk_elements: int = DEFAULT_CHUNK_ELEMENTS,
+) -> torch.Tensor:
+    """Grey lumitexels (N, c) for N points; per-point parameters are (N,) tensors.
+
+    Differentiable with respect to every input. Points are processed in chunks of at
+    most ``chunk_elements // c`` so memory stays bounded for any N.
+    """
+    n = position.shape[0]
+    step = max(1, chunk_elements // max(1, rig.num_leds))
+    if n <= step:
+        md, ms = lumitexel_terms(rig, position, normal, tangent, alpha_x, alpha_y)
+        return _as_column(rho_d, position) * md + _as_column(rho_s, position) * ms
+    parts = []
+    for s in range(0, n, step):
+        sl = slice(s, s + step)
+        parts.append(render_lumitexels(rig, position[sl], normal[sl], tangent[sl], rho_d[sl],
+                                       rho_s[sl], alpha_x[sl], alpha_y[sl], chunk_elements))
+    return torch.cat(parts)
+
+
+def iter_point_chunks(n: int, num_leds: int, chunk_elements: int = DEFAULT_CHUNK_ELEMENTS
+                      ) -> Iterator[slice]:
+    """Slices of at most ``chunk_elements // num_leds`` points covering range(n)."""
+    step = max(1, chunk_elements // max(1, num_leds))
+    for s in range(0, n, step):
+        yield slice(s, min(n, s + step))

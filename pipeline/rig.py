@@ -1,0 +1,448 @@
+"""The rig model: LED boards, emitters, camera and sample region, read from versioned JSON.
+
+A rig file (format ``lumistage-rig``, version 1, documented in docs/rig-format.md) lists
+boards of LEDs on a regular grid. LED ``(row, column)`` of a board sits at
+``origin + column * pitch[0] * column_axis + row * pitch[1] * row_axis`` (mm) and faces
+the board's ``normal``. Lumitexel order is the LED order of the file: boards in file
+order, each board row-major (row 0 columns 0..C-1, then row 1, ...).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import FileFormatError, LumistageError
+from pipeline.resources import resource_path
+
+RIG_FORMAT = "lumistage-rig"
+RIG_VERSION = 1
+BUILTIN_RIGS = ("kang2018", "kang2018-gt", "mini")
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Angular emission profile Ψ(cos θ_l) of an LED, θ_l measured from the LED normal."""
+
+    kind: str = "uniform"  # "uniform" | "cosine_power" | "table"
+    exponent: float = 0.0
+    cos_theta: tuple[float, ...] = ()
+    value: tuple[float, ...] = ()
+
+    def evaluate(self, cos_theta: np.ndarray) -> np.ndarray:
+        c = np.clip(cos_theta, 0.0, 1.0)
+        if self.kind == "uniform":
+            return np.ones_like(c)
+        if self.kind == "cosine_power":
+            return c**self.exponent
+        return np.interp(c, self.cos_theta, self.value)
+
+    def to_json(self) -> dict[str, Any]:
+        if self.kind == "uniform":
+            return {"type": "uniform"}
+        if self.kind == "cosine_power":
+            return {"type": "cosine_power", "exponent": self.exponent}
+        return {"type": "table", "cos_theta": list(self.cos_theta), "value": list(self.value)}
+
+
+@dataclass(frozen=True)
+class Board:
+    name: str
+    origin: np.ndarray  # (3,) mm, centre of LED (0, 0)
+    column_axis: np.ndarray  # (3,) unit
+    row_axis: np.ndarray  # (3,) unit
+    normal: np.ndarray  # (3,) unit, towards the sample
+    columns: int
+    rows: int
+    pitch: tuple[float, float]  # (column, row) spacing, mm
+    led_size: tuple[float, float]
+    power: np.ndarray  # (rows * columns,) E_l, emitter power x area
+    profile: Profile
+    layout_origin: np.ndarray  # (2,) unfolded-layout position of LED (0, 0)
+    layout_column_axis: np.ndarray  # (2,)
+    layout_row_axis: np.ndarray  # (2,)
+
+    @property
+    def num_leds(self) -> int:
+        return self.columns * self.rows
+
+    def grid(self) -> tuple[np.ndarray, np.ndarray]:
+        """Row and column index of each LED, row-major."""
+        rows, cols = np.divmod(np.arange(self.num_leds), self.columns)
+        return rows, cols
+
+    def positions(self) -> np.ndarray:
+        rows, cols = self.grid()
+        return (
+            self.origin[None, :]
+            + (cols * self.pitch[0])[:, None] * self.column_axis[None, :]
+            + (rows * self.pitch[1])[:, None] * self.row_axis[None, :]
+        )
+
+    def layout(self) -> np.ndarray:
+        rows, cols = self.grid()
+        return (
+            self.layout_origin[None, :]
+            + (cols * self.pitch[0])[:, None] * self.layout_column_axis[None, :]
+            + (rows * self.pitch[1])[:, None] * self.layout_row_axis[None, :]
+        )
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def matrix(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=float)
+
+
+@dataclass(frozen=True)
+class Camera:
+    position: np.ndarray  # (3,) mm, the centre of projection
+    look_at: np.ndarray  # (3,)
+    up: np.ndarray  # (3,)
+    intrinsics: Intrinsics
+
+    def rotation(self) -> np.ndarray:
+        """World-to-camera rotation (rows: camera x right, y down, z forward; OpenCV)."""
+        forward = self.look_at - self.position
+        forward = forward / np.linalg.norm(forward)
+        right = np.cross(forward, self.up)
+        right = right / np.linalg.norm(right)
+        down = np.cross(forward, right)
+        return np.stack([right, down, forward])
+
+    def elevation_deg(self) -> float:
+        d = self.position - self.look_at
+        return float(np.degrees(np.arcsin(d[2] / np.linalg.norm(d))))
+
+
+@dataclass(frozen=True)
+class SampleRegion:
+    center: tuple[float, float]
+    size: tuple[float, float]  # (x, y) extent, mm
+
+    def contains(self, xy: np.ndarray) -> np.ndarray:
+        half = np.asarray(self.size) / 2
+        return np.all(np.abs(xy - np.asarray(self.center)) <= half + 1e-9, axis=-1)
+
+
+@dataclass(frozen=True)
+class Rig:
+    """A loaded, validated rig. Arrays are in lumitexel order."""
+
+    name: str
+    description: str
+    box_size: tuple[float, float, float]
+    boards: tuple[Board, ...]
+    camera: Camera
+    sample_region: SampleRegion
+    source: dict[str, Any] = field(repr=False, compare=False)
+    path: str = ""
+
+    @property
+    def num_leds(self) -> int:
+        return sum(b.num_leds for b in self.boards)
+
+    @property
+    def positions(self) -> np.ndarray:
+        return np.concatenate([b.positions() for b in self.boards])
+
+    @property
+    def normals(self) -> np.ndarray:
+        return np.concatenate([np.repeat(b.normal[None], b.num_leds, 0) for b in self.boards])
+
+    @property
+    def power(self) -> np.ndarray:
+        return np.concatenate([b.power for b in self.boards])
+
+    @property
+    def layout(self) -> np.ndarray:
+        return np.concatenate([b.layout() for b in self.boards])
+
+    @property
+    def board_index(self) -> np.ndarray:
+        return np.concatenate([np.full(b.num_leds, i) for i, b in enumerate(self.boards)])
+
+    def led_location(self, index: int) -> tuple[str, int, int]:
+        """(board name, row, column) of an LED given its lumitexel index."""
+        if not 0 <= index < self.num_leds:
+            raise LumistageError(f"LED {index} is out of range for rig {self.name!r}")
+        for board in self.boards:
+            if index < board.num_leds:
+                row, col = divmod(index, board.columns)
+                return board.name, row, col
+            index -= board.num_leds
+        raise AssertionError("unreachable")
+
+    def profile_values(self, cos_theta: np.ndarray) -> np.ndarray:
+        """Ψ_l for each LED at the given cosines (shape (..., c))."""
+        out = np.empty(np.broadcast_shapes(cos_theta.shape), dtype=float)
+        start = 0
+        for board in self.boards:
+            sl = slice(start, start + board.num_leds)
+            out[..., sl] = board.profile.evaluate(cos_theta[..., sl])
+            start += board.num_leds
+        return out
+
+    @property
+    def has_uniform_profile(self) -> bool:
+        return all(b.profile.kind == "uniform" for b in self.boards)
+
+    @property
+    def hash(self) -> str:
+        """SHA-256 of the rig's physical content (everything but name and description)."""
+        content = {k: v for k, v in self.source.items() if k not in ("name", "description")}
+        blob = json.dumps(content, sort_keys=True, separators=(",", ":")).encode()
+        return hashlib.sha256(blob).hexdigest()
+
+    def summary(self) -> dict[str, Any]:
+        cam = self.camera
+        return {
+            "name": self.name,
+            "description": self.description,
+            "num_leds": self.num_leds,
+            "hash": self.hash,
+            "box_size_mm": list(self.box_size),
+            "boards": [
+                {
+                    "name": b.name,
+                    "columns": b.columns,
+                    "rows": b.rows,
+                    "num_leds": b.num_leds,
+                    "pitch_mm": list(b.pitch),
+                }
+                for b in self.boards
+            ],
+            "camera": {
+                "position": cam.position.tolist(),
+                "look_at": cam.look_at.tolist(),
+                "elevation_deg": round(cam.elevation_deg(), 3),
+                "intrinsics": vars(cam.intrinsics),
+            },
+            "sample_region": {
+                "center": [float(v) for v in self.sample_region.center],
+                "size": [float(v) for v in self.sample_region.size],
+            },
+        }
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+class _Reader:
+    """Pulls typed fields out of the JSON, naming the file and the field on failure."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def fail(self, where: str, problem: str) -> FileFormatError:
+        return FileFormatError(self.path, where, problem)
+
+    def get(self, obj: dict[str, Any], key: str, where: str) -> Any:
+        if not isinstance(obj, dict):
+            raise self.fail(where, "must be an object")
+        if key not in obj:
+            raise self.fail(f"{where}.{key}".lstrip("."), "is missing")
+        return obj[key]
+
+    def number(self, value: Any, where: str, positive: bool = False) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
+            raise self.fail(where, f"must be a finite number, got {value!r}")
+        if positive and value <= 0:
+            raise self.fail(where, f"must be positive, got {value!r}")
+        return float(value)
+
+    def integer(self, value: Any, where: str) -> int:
+        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            raise self.fail(where, f"must be a positive integer, got {value!r}")
+        return value
+
+    def vector(self, value: Any, n: int, where: str, unit: bool = False) -> np.ndarray:
+        if not isinstance(value, list) or len(value) != n:
+            raise self.fail(where, f"must be a list of {n} numbers")
+        v = np.array([self.number(x, f"{where}[{i}]") for i, x in enumerate(value)])
+        if unit:
+            norm = np.linalg.norm(v)
+            if abs(norm - 1.0) > 1e-6:
+                raise self.fail(where, f"must be a unit vector (length {norm:.6g})")
+        return v
+
+
+def _read_profile(r: _Reader, raw: Any, where: str) -> Profile:
+    if raw is None:
+        return Profile()
+    kind = r.get(raw, "type", where)
+    if kind == "uniform":
+        return Profile()
+    if kind == "cosine_power":
+        exponent = r.number(r.get(raw, "exponent", where), f"{where}.exponent")
+        if exponent < 0:
+            raise r.fail(f"{where}.exponent", "must be >= 0")
+        return Profile("cosine_power", exponent=exponent)
+    if kind == "table":
+        cos_t = r.get(raw, "cos_theta", where)
+        val = r.get(raw, "value", where)
+        if not isinstance(cos_t, list) or not isinstance(val, list) or len(cos_t) != len(val):
+            raise r.fail(where, "cos_theta and value must be lists of the same length")
+        if len(cos_t) < 2:
+            raise r.fail(f"{where}.cos_theta", "needs at least 2 samples")
+        c = [r.number(x, f"{where}.cos_theta[{i}]") for i, x in enumerate(cos_t)]
+        v = [r.number(x, f"{where}.value[{i}]") for i, x in enumerate(val)]
+        if any(b <= a for a, b in itertools.pairwise(c)):
+            raise r.fail(f"{where}.cos_theta", "must be strictly increasing")
+        if any(x < 0 for x in v):
+            raise r.fail(f"{where}.value", "must be >= 0")
+        return Profile("table", cos_theta=tuple(c), value=tuple(v))
+    raise r.fail(f"{where}.type", f"unknown profile type {kind!r} (uniform, cosine_power, table)")
+
+
+def _read_board(r: _Reader, raw: Any, i: int, names: set[str]) -> Board:
+    w = f"boards[{i}]"
+    name = r.get(raw, "name", w)
+    if not isinstance(name, str) or not name:
+        raise r.fail(f"{w}.name", "must be a non-empty string")
+    if name in names:
+        raise r.fail(f"{w}.name", f"duplicate board name {name!r}")
+    names.add(name)
+    columns = r.integer(r.get(raw, "columns", w), f"{w}.columns")
+    rows = r.integer(r.get(raw, "rows", w), f"{w}.rows")
+    col_axis = r.vector(r.get(raw, "column_axis", w), 3, f"{w}.column_axis", unit=True)
+    row_axis = r.vector(r.get(raw, "row_axis", w), 3, f"{w}.row_axis", unit=True)
+    normal = r.vector(r.get(raw, "normal", w), 3, f"{w}.normal", unit=True)
+    if abs(col_axis @ row_axis) > 1e-6:
+        raise r.fail(f"{w}.row_axis", "must be perpendicular to column_axis")
+    if abs(normal @ col_axis) > 1e-6 or abs(normal @ row_axis) > 1e-6:
+        raise r.fail(f"{w}.normal", "must be perpendicular to the board's axes")
+    pitch_raw = r.get(raw, "pitch", w)
+    pitch = tuple(float(x) for x in r.vector(pitch_raw, 2, f"{w}.pitch"))
+    if min(pitch) <= 0:
+        raise r.fail(f"{w}.pitch", "must be positive")
+    led_size = tuple(float(x) for x in r.vector(raw.get("led_size", [1.4, 1.4]), 2, f"{w}.led_size"))
+    power_raw = r.get(raw, "power", w)
+    if isinstance(power_raw, list):
+        if len(power_raw) != rows * columns:
+            raise r.fail(f"{w}.power", f"has {len(power_raw)} values for {rows * columns} LEDs")
+        power = np.array([r.number(x, f"{w}.power[{k}]") for k, x in enumerate(power_raw)])
+    else:
+        power = np.full(rows * columns, r.number(power_raw, f"{w}.power", positive=True))
+    if np.any(power < 0):
+        raise r.fail(f"{w}.power", "must be >= 0")
+    layout = r.get(raw, "layout", w)
+    return Board(
+        name=name,
+        origin=r.vector(r.get(raw, "origin", w), 3, f"{w}.origin"),
+        column_axis=col_axis,
+        row_axis=row_axis,
+        normal=normal,
+        columns=columns,
+        rows=rows,
+        pitch=(pitch[0], pitch[1]),
+        led_size=(led_size[0], led_size[1]),
+        power=power,
+        profile=_read_profile(r, raw.get("profile"), f"{w}.profile"),
+        layout_origin=r.vector(r.get(layout, "origin", f"{w}.layout"), 2, f"{w}.layout.origin"),
+        layout_column_axis=r.vector(
+            r.get(layout, "column_axis", f"{w}.layout"), 2, f"{w}.layout.column_axis", unit=True
+        ),
+        layout_row_axis=r.vector(
+            r.get(layout, "row_axis", f"{w}.layout"), 2, f"{w}.layout.row_axis", unit=True
+        ),
+    )
+
+
+def rig_from_dict(raw: Any, path: str = "<rig>") -> Rig:
+    """Validate a parsed rig document and build the typed model."""
+    r = _Reader(path)
+    if not isinstance(raw, dict):
+        raise r.fail("", "must be a JSON object")
+    if raw.get("format") != RIG_FORMAT:
+        raise r.fail("format", f"must be {RIG_FORMAT!r}, got {raw.get('format')!r}")
+    version = r.get(raw, "version", "")
+    if version != RIG_VERSION:
+        raise r.fail("version", f"version {version!r} is not supported (this build reads 1)")
+    name = r.get(raw, "name", "")
+    if not isinstance(name, str) or not name:
+        raise r.fail("name", "must be a non-empty string")
+    boards_raw = r.get(raw, "boards", "")
+    if not isinstance(boards_raw, list) or not boards_raw:
+        raise r.fail("boards", "must be a non-empty list")
+    names: set[str] = set()
+    boards = tuple(_read_board(r, b, i, names) for i, b in enumerate(boards_raw))
+    cam_raw = r.get(raw, "camera", "")
+    intr_raw = r.get(cam_raw, "intrinsics", "camera")
+    intr = Intrinsics(
+        width=r.integer(r.get(intr_raw, "width", "camera.intrinsics"), "camera.intrinsics.width"),
+        height=r.integer(r.get(intr_raw, "height", "camera.intrinsics"), "camera.intrinsics.height"),
+        **{
+            k: r.number(r.get(intr_raw, k, "camera.intrinsics"), f"camera.intrinsics.{k}", k[0] == "f")
+            for k in ("fx", "fy", "cx", "cy")
+        },
+    )
+    camera = Camera(
+        position=r.vector(r.get(cam_raw, "position", "camera"), 3, "camera.position"),
+        look_at=r.vector(r.get(cam_raw, "look_at", "camera"), 3, "camera.look_at"),
+        up=r.vector(cam_raw.get("up", [0, 0, 1]), 3, "camera.up"),
+        intrinsics=intr,
+    )
+    if camera.position[2] <= 0:
+        raise r.fail("camera.position", "must be above the sample plane (z > 0)")
+    if np.linalg.norm(np.cross(camera.look_at - camera.position, camera.up)) < 1e-9:
+        raise r.fail("camera.up", "must not be parallel to the viewing direction")
+    region_raw = r.get(raw, "sample_region", "")
+    size = r.vector(r.get(region_raw, "size", "sample_region"), 2, "sample_region.size")
+    if min(size) <= 0:
+        raise r.fail("sample_region.size", "must be positive")
+    center = r.vector(region_raw.get("center", [0, 0]), 2, "sample_region.center")
+    box = r.vector(r.get(raw, "box_size", ""), 3, "box_size")
+    for i, board in enumerate(boards):
+        if np.any(board.positions()[:, 2] <= 0):
+            raise r.fail(f"boards[{i}]", "has LEDs at or below the sample plane")
+    return Rig(
+        name=name,
+        description=str(raw.get("description", "")),
+        box_size=(box[0], box[1], box[2]),
+        boards=boards,
+        camera=camera,
+        sample_region=SampleRegion(center=(center[0], center[1]), size=(size[0], size[1])),
+        source=raw,
+        path=path,
+    )
+
+
+def load_rig(name_or_path: str | Path) -> Rig:
+    """Load a built-in rig by name (``mini``, ``kang2018``, ``kang2018-gt``) or a rig file."""
+    text = str(name_or_path)
+    path = Path(text)
+    if text in BUILTIN_RIGS or (not path.suffix and not path.exists()):
+        candidate = resource_path("rigs", f"{text}.json")
+        if not candidate.exists():
+            known = ", ".join(BUILTIN_RIGS)
+            raise LumistageError(f"no rig named {text!r} (built-in rigs: {known}; or give a path)")
+        path = candidate
+    if not path.exists():
+        raise LumistageError(f"{path}: rig file not found")
+    try:
+        raw = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(path, f"line {exc.lineno} column {exc.colno}", exc.msg) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LumistageError(f"{path}: cannot read rig file: {exc}") from None
+    return rig_from_dict(raw, str(path))
+
+
+def save_rig_dict(raw: dict[str, Any], path: Path) -> None:
+    """Write a rig document (validated first) in a stable, diff-friendly layout."""
+    rig_from_dict(raw, str(path))
+    path.write_text(json.dumps(raw, indent=1) + "\n", encoding="utf-8")

@@ -1,0 +1,39 @@
+"""Shared fixtures: seeded randomness, a few threads, and rigs loaded once."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+os.environ.setdefault("LUMISTAGE_TEST", "1")
+
+
+@pytest.fixture(autouse=True)
+def _seeded() -> None:
+    import numpy as np
+    import torch
+
+    np.random.seed(0)
+    torch.manual_seed(0)
+
+
+@pytest.fixture(scope="session")
+def mini_rig():
+    from pipeline.rig import load_rig
+
+    return load_rig("mini")
+
+
+@pytest.fixture(scope="session")
+def gt_rig():
+    from pipeline.rig import load_rig
+
+    return load_rig("kang2018-gt")
+
+
+@pytest.fixture(scope="session")
+def full_rig():
+    from pipeline.rig import load_rig
+
+    return load_rig("kang2018")

@@ -1,0 +1,1 @@
+"""Reusable Qt widgets that show pipeline data. They never import the app."""
