@@ -1,0 +1,1 @@
+"""The Lumistage studio: the Qt application that drives the pipeline step by step."""

@@ -1,0 +1,170 @@
+"""The lumitexel model of the fitter: the renderer's physics with an analytic Jacobian.
+
+For one point the quantities that do not depend on the BRDF parameters are computed once
+(:class:`PointGeometry`): light directions ωi and half vectors h per LED (world), the LED
+factor ``E_l Ψ_l max(0, -n_l·ωi) / r²`` and the Fresnel term (which depends on ωi·h only).
+The parameters then enter only through the local frame (t, b, n) and αx, αy:
+
+    m_l = Fl · [ρd/π · max(0, ωi·n) + ρs · D(h) F G1(ωi) G1(ωo) / (4 ωo·n)]
+
+which equals ``pipeline.lumitexel.render_lumitexels`` (the cos θi of Eq. 1 cancels the
+one in the BRDF's denominator). The frame is updated by small rotations δω in its own
+axes (no pole, no singular parameterisation); the derivative of a fixed vector's local
+coordinates v is then ``∂v/∂ω_k = v × e_k``, which makes the Jacobian a few elementwise
+products. Arrays are laid out (N, 3, c) so local coordinates are one batched matmul.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from pipeline.brdf import F0
+from pipeline.lumitexel import RigTensors, _profile
+
+_EPS = 1e-12
+NUM_PARAMS = 7  # ω_t, ω_b, ω_n, ln αx, ln αy, ρd, ρs
+
+
+@dataclass
+class PointGeometry:
+    """Parameter-independent geometry of N points against a rig's c LEDs."""
+
+    wi: torch.Tensor  # (N, 3, c) world light directions
+    h: torch.Tensor  # (N, 3, c) world half vectors
+    wo: torch.Tensor  # (N, 3) world view directions
+    led_factor: torch.Tensor  # (N, c) E Ψ max(0, cos θ_l) / r², times the sample weight
+    fresnel: torch.Tensor  # (N, c) Schlick F(ωi·h)
+
+    def __len__(self) -> int:
+        return int(self.wo.shape[0])
+
+    def select(self, idx: torch.Tensor) -> PointGeometry:
+        return PointGeometry(self.wi[idx], self.h[idx], self.wo[idx], self.led_factor[idx],
+                             self.fresnel[idx])
+
+
+def point_geometry(rig: RigTensors, position: torch.Tensor, weight: torch.Tensor | None = None
+                   ) -> PointGeometry:
+    """Geometry for points (N, 3); ``weight`` (N, c) in {0, 1} drops entries (saturated, NaN)."""
+    d = rig.positions.unsqueeze(0) - position.unsqueeze(1)  # (N, c, 3)
+    r2 = torch.sum(d * d, dim=-1)
+    wi = d * torch.rsqrt(r2).unsqueeze(-1)
+    v = rig.camera_position.unsqueeze(0) - position
+    wo = v / torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    h = wi + wo.unsqueeze(1)
+    h = h / torch.clamp(torch.linalg.vector_norm(h, dim=-1, keepdim=True), min=_EPS)
+    cos_l = -torch.sum(wi * rig.normals.unsqueeze(0), dim=-1)
+    factor = rig.power.unsqueeze(0) * torch.clamp(cos_l, min=0) / r2
+    if rig.profile_table is not None:
+        factor = factor * _profile(rig, cos_l)
+    if weight is not None:
+        factor = factor * weight
+    c = torch.clamp(torch.sum(wi * h, dim=-1), 0.0, 1.0)
+    fresnel = F0 + (1.0 - F0) * (1.0 - c) ** 5
+    return PointGeometry(wi.transpose(1, 2).contiguous(), h.transpose(1, 2).contiguous(), wo,
+                         factor, fresnel)
+
+
+@dataclass
+class Terms:
+    """Diffuse and specular bases per unit albedo (N, c), and what the Jacobian needs."""
+
+    md: torch.Tensor
+    ms: torch.Tensor
+    jac: torch.Tensor | None = None  # (N, 5, c): ∂(ρd Md + ρs Ms)/∂(ω, ln α) at given ρ
+
+
+def _smith_g1(a2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """G1 = 1 / (1 + Λ) = 2 / (1 + sqrt(1 + a²)) and ∂ln G1/∂a²."""
+    sq = torch.sqrt(1.0 + a2)
+    return 2.0 / (1.0 + sq), -0.5 / (sq * (1.0 + sq))
+
+
+def evaluate(geo: PointGeometry, frame: torch.Tensor, alpha_x: torch.Tensor, alpha_y: torch.Tensor,
+             rho_d: torch.Tensor | None = None, rho_s: torch.Tensor | None = None) -> Terms:
+    """Md, Ms for frames (N, 3, 3) (rows t, b, n) and roughness (N,); with ρ, also the Jacobian."""
+    hl = torch.bmm(frame, geo.h)  # (N, 3, c)
+    wl = torch.bmm(frame, geo.wi)
+    wol = torch.bmm(frame, geo.wo.unsqueeze(-1)).squeeze(-1)  # (N, 3)
+    hx, hy, hz = hl.unbind(1)
+    wx, wy, wz = wl.unbind(1)
+    cos_o = wol[:, 2]
+    vis_o = (cos_o > 0).to(frame.dtype).unsqueeze(-1)
+    ax2 = (alpha_x * alpha_x).unsqueeze(-1)
+    ay2 = (alpha_y * alpha_y).unsqueeze(-1)
+
+    lit = (wz > 0) & (hz > 0)
+    fl = geo.led_factor * vis_o
+    md = fl * torch.clamp(wz, min=0) * (1.0 / math.pi)
+
+    s = hx * hx / ax2 + hy * hy / ay2 + hz * hz
+    d = 1.0 / (math.pi * (alpha_x * alpha_y).unsqueeze(-1) * s * s)
+    wz2 = torch.clamp(wz * wz, min=_EPS)
+    a2i = (ax2 * wx * wx + ay2 * wy * wy) / wz2
+    g1i, kgi = _smith_g1(a2i)
+    woz2 = torch.clamp(cos_o * cos_o, min=_EPS)
+    a2o = (ax2.squeeze(-1) * wol[:, 0] ** 2 + ay2.squeeze(-1) * wol[:, 1] ** 2) / woz2
+    g1o, kgo = _smith_g1(a2o)
+    point = (g1o / (4.0 * torch.clamp(cos_o, min=_EPS))).unsqueeze(-1)
+    ms = torch.where(lit, fl * geo.fresnel * d * g1i * point, torch.zeros_like(fl))
+    if rho_d is None or rho_s is None:
+        return Terms(md, ms)
+
+    # ∂ln(spec)/∂ω_k: from D through h, from G1(ωi) through ωi, from G1(ωo)/cos_o (per point)
+    u = 4.0 / s
+    inv_ax2, inv_ay2 = 1.0 / ax2, 1.0 / ay2
+    wz_safe = torch.where(wz > 0, wz, torch.ones_like(wz))
+    gi = 2.0 * kgi
+    dls_x = u * hy * hz * (1.0 - inv_ay2) + gi * wy / wz_safe * (ay2 + a2i)
+    dls_y = u * hx * hz * (inv_ax2 - 1.0) - gi * wx / wz_safe * (ax2 + a2i)
+    dls_z = u * hx * hy * (inv_ay2 - inv_ax2) + gi * wx * wy * (ax2 - ay2) / wz2
+    ox, oy, oz = wol.unbind(-1)
+    oz_safe = torch.where(oz > 0, oz, torch.ones_like(oz))
+    ax2p, ay2p = ax2.squeeze(-1), ay2.squeeze(-1)
+    go = 2.0 * kgo
+    # ln(G1o / cos_o): ∂/∂ω_x uses (0, oz, -oy), ∂/∂ω_y uses (-oz, 0, ox), ∂/∂ω_z (oy, -ox, 0)
+    dpo_x = go * oy / oz_safe * (ay2p + a2o) + oy / oz_safe
+    dpo_y = -go * ox / oz_safe * (ax2p + a2o) - ox / oz_safe
+    dpo_z = go * ox * oy * (ax2p - ay2p) / woz2
+    dls_ax = u * hx * hx * inv_ax2 - 1.0 + gi * ax2 * wx * wx / wz2 + (go * ax2p * ox * ox / woz2
+                                                                       ).unsqueeze(-1)
+    dls_ay = u * hy * hy * inv_ay2 - 1.0 + gi * ay2 * wy * wy / wz2 + (go * ay2p * oy * oy / woz2
+                                                                       ).unsqueeze(-1)
+    spec = ms * rho_s.unsqueeze(-1)
+    diff = fl * (wz > 0).to(fl.dtype) * (rho_d.unsqueeze(-1) / math.pi)
+    jac = torch.stack([
+        spec * (dls_x + dpo_x.unsqueeze(-1)) - diff * wy,
+        spec * (dls_y + dpo_y.unsqueeze(-1)) + diff * wx,
+        spec * (dls_z + dpo_z.unsqueeze(-1)),
+        spec * dls_ax,
+        spec * dls_ay,
+    ], dim=1)
+    return Terms(md, ms, jac)
+
+
+def rotate_frames(frame: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
+    """Frames (N, 3, 3) turned by the rotation vectors ω (N, 3) given in their own axes."""
+    theta = torch.linalg.vector_norm(omega, dim=-1, keepdim=True)  # (N, 1)
+    k = omega / torch.clamp(theta, min=_EPS)
+    kx, ky, kz = k.unbind(-1)
+    zero = torch.zeros_like(kx)
+    kmat = torch.stack([torch.stack([zero, -kz, ky], -1), torch.stack([kz, zero, -kx], -1),
+                        torch.stack([-ky, kx, zero], -1)], dim=-2)
+    eye = torch.eye(3, dtype=frame.dtype, device=frame.device).expand_as(kmat)
+    st = torch.sin(theta).unsqueeze(-1)
+    ct = (1.0 - torch.cos(theta)).unsqueeze(-1)
+    q = eye + st * kmat + ct * torch.bmm(kmat, kmat)
+    new = torch.bmm(q.transpose(1, 2), frame)
+    return orthonormalise(new)
+
+
+def orthonormalise(frame: torch.Tensor) -> torch.Tensor:
+    """Re-orthonormalise rows (t, b, n), keeping n and the plane of t."""
+    n = frame[:, 2] / torch.linalg.vector_norm(frame[:, 2], dim=-1, keepdim=True)
+    t = frame[:, 0] - torch.sum(frame[:, 0] * n, dim=-1, keepdim=True) * n
+    t = t / torch.clamp(torch.linalg.vector_norm(t, dim=-1, keepdim=True), min=_EPS)
+    b = torch.linalg.cross(n, t, dim=-1)
+    return torch.stack([t, b, n], dim=1)

@@ -1,0 +1,122 @@
+"""Every lighting pattern on the unfolded layout: learned beside PCA, float or 8-bit.
+
+Columns are named pattern sets (for example "learned (mini-16)" and "PCA (mini-16-pca)"),
+each (#, c) in lumitexel order. The float view shows the trained values clipped to [0, 1];
+the 8-bit view shows what the LED controller actually drives (PWM / 255). When a column has
+only one of the two, the other is derived (8-bit = round(255 clip(v))) or reused.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from PySide6.QtCore import Qt
+from PySide6.QtWidgets import (
+    QButtonGroup,
+    QGridLayout,
+    QHBoxLayout,
+    QLabel,
+    QRadioButton,
+    QScrollArea,
+    QVBoxLayout,
+    QWidget,
+)
+
+from widgets.led_layout_view import LedLayoutView
+
+
+def quantize8(patterns: np.ndarray) -> np.ndarray:
+    """The controller's 8-bit PWM values of float patterns in [0, 1]."""
+    return np.round(np.clip(patterns, 0.0, 1.0) * 255).astype(np.uint8)
+
+
+class PatternGallery(QWidget):
+    """A scrollable grid: one row per pattern, one column per pattern set."""
+
+    def __init__(self, parent: QWidget | None = None, thumb_width: int = 220) -> None:
+        super().__init__(parent)
+        self.thumb_width = thumb_width
+        self.rig = None
+        self.columns: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.views: dict[tuple[str, int], LedLayoutView] = {}
+        self.float_button = QRadioButton("float patterns (trained)")
+        self.u8_button = QRadioButton("8-bit patterns (what the LEDs show)")
+        self.float_button.setToolTip("The encoder weights as trained, clipped to [0, 1]")
+        self.u8_button.setToolTip("Quantized to the controller's 8-bit PWM: value = PWM / 255")
+        self.u8_button.setChecked(True)
+        group = QButtonGroup(self)
+        group.addButton(self.float_button)
+        group.addButton(self.u8_button)
+        self.float_button.toggled.connect(lambda _on: self._refresh())
+        self.status = QLabel("no patterns loaded")
+        top = QHBoxLayout()
+        top.addWidget(self.float_button)
+        top.addWidget(self.u8_button)
+        top.addStretch(1)
+        top.addWidget(self.status)
+        self.grid_host = QWidget()
+        self.grid = QGridLayout(self.grid_host)
+        self.grid.setSpacing(6)
+        scroll = QScrollArea()
+        scroll.setWidgetResizable(True)
+        scroll.setWidget(self.grid_host)
+        layout = QVBoxLayout(self)
+        layout.setContentsMargins(0, 0, 0, 0)
+        layout.addLayout(top)
+        layout.addWidget(scroll, 1)
+
+    @property
+    def eight_bit(self) -> bool:
+        return self.u8_button.isChecked()
+
+    def set_patterns(self, rig, columns: dict[str, tuple[np.ndarray | None, np.ndarray | None]]) -> None:
+        """``columns``: name -> (float patterns (#, c) or None, uint8 patterns (#, c) or None)."""
+        self.rig = rig
+        self.columns = {}
+        for name, (f, u8) in columns.items():
+            if f is None and u8 is None:
+                continue
+            if u8 is None:
+                u8 = quantize8(np.asarray(f))
+            if f is None:
+                f = np.asarray(u8, dtype=np.float64) / 255.0
+            f, u8 = np.asarray(f, dtype=np.float64), np.asarray(u8, dtype=np.uint8)
+            if f.shape != u8.shape or f.ndim != 2 or f.shape[1] != rig.num_leds:
+                raise ValueError(f"{name}: patterns must be (#, {rig.num_leds}), got {f.shape}")
+            self.columns[name] = (f, u8)
+        self._rebuild()
+
+    def _rebuild(self) -> None:
+        while self.grid.count():
+            item = self.grid.takeAt(0)
+            if item.widget() is not None:
+                item.widget().deleteLater()
+        self.views = {}
+        if not self.columns:
+            self.status.setText("no patterns loaded")
+            return
+        scale = self.thumb_width / max(float(np.ptp(self.rig.layout[:, 0])), 1.0)
+        for col, name in enumerate(self.columns):
+            head = QLabel(f"<b>{name}</b>")
+            head.setAlignment(Qt.AlignmentFlag.AlignCenter)
+            self.grid.addWidget(head, 0, col + 1)
+        rows = max(f.shape[0] for f, _ in self.columns.values())
+        for k in range(rows):
+            self.grid.addWidget(QLabel(f"#{k + 1}"), k + 1, 0)
+            for col, (name, (f, _u8)) in enumerate(self.columns.items()):
+                if k >= f.shape[0]:
+                    continue
+                view = LedLayoutView(self.rig, parent=self.grid_host, scale=scale)
+                view.setMinimumSize(self.thumb_width, int(self.thumb_width * 0.93))
+                self.views[(name, k)] = view
+                self.grid.addWidget(view, k + 1, col + 1)
+        self._refresh()
+
+    def _refresh(self) -> None:
+        for (name, k), view in self.views.items():
+            f, u8 = self.columns[name]
+            values = u8[k] / 255.0 if self.eight_bit else np.clip(f[k], 0.0, 1.0)
+            view.set_values(values, 0.0, 1.0)
+        if self.columns:
+            n = {name: f.shape[0] for name, (f, _) in self.columns.items()}
+            kind = "8-bit" if self.eight_bit else "float"
+            self.status.setText(", ".join(f"{name}: {v}" for name, v in n.items()) + f" — {kind}")
