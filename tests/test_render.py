@@ -172,3 +172,25 @@ def test_display_image_is_srgb():
     img = display_image(np.array([[[0.0, 0.5, 2.0]]]), exposure_stops=1.0)
     assert img.tolist() == [[[0, 255, 255]]]
     assert display_image(np.array([[[0.2159]]]))[0, 0, 0] == 128  # sRGB mid grey
+
+
+def test_render_command_writes_exr_and_png(tmp_path, capsys):
+    from app.cli.main import main
+    from pipeline.exr import read_exr
+    from pipeline.svbrdf import save_maps
+
+    maps = random_maps(6, 8, seed=4)
+    save_maps(maps, tmp_path / "maps", previews=False)
+    assert main(["render", str(tmp_path / "maps"), "--light", "disk:20,-10,150,30", "--view",
+                 "0,-150,220", "--out", str(tmp_path / "r.exr")]) == 0
+    img = read_exr(tmp_path / "r.exr")
+    expect = render_maps(maps, DiskLight((20.0, -10.0, 150.0), 30.0), (0, -150, 220))
+    np.testing.assert_allclose(img, expect, rtol=1e-6)
+    assert main(["render", str(tmp_path / "maps"), "--light", "point:0,0,100", "--out",
+                 str(tmp_path / "r.png"), "--exposure", "-1"]) == 0
+    assert (tmp_path / "r.png").stat().st_size > 0
+    assert main(["render", str(tmp_path / "maps"), "--light", "point:0,0", "--out",
+                 str(tmp_path / "x.png")]) == 1
+    assert "point:X,Y,Z" in capsys.readouterr().err
+    assert main(["render", str(tmp_path / "nope"), "--light", "point:0,0,1", "--out",
+                 str(tmp_path / "x.png")]) == 1

@@ -37,3 +37,15 @@ def need_attr(module: str, name: str, purpose: str):
     if not hasattr(mod, name):
         raise MissingPartError(f"{purpose} is not available in this build: {module}.{name} is missing")
     return getattr(mod, name)
+
+
+def find(name: str, modules: tuple[str, ...], purpose: str):
+    """``name`` from the first of ``modules`` that has it (the interfaces name the package;
+    a part may keep it in a submodule)."""
+    for module in modules:
+        if has_part(module):
+            mod = importlib.import_module(module)
+            if hasattr(mod, name):
+                return getattr(mod, name)
+    raise MissingPartError(f"{purpose} is not available in this build: {name} is not in "
+                           f"{' or '.join(modules)}")

@@ -58,6 +58,7 @@ class StudioState(QObject):
         self.session_folder: Path | None = None
         self.maps_folder: Path | None = None
         self.calibration_path: Path | None = None
+        self.patterns_uploaded = False
         self.steps: dict[Step, tuple[StepState, str]] = {
             s: (StepState.NOT_STARTED, "") for s in STEPS}
 

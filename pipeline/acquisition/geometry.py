@@ -88,7 +88,8 @@ class PinholeCamera:
         d = d_cam @ self.R  # R^T d_cam for row vectors
         return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
-    def intersect_plane(self, plane_point: np.ndarray, plane_normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def intersect_plane(self, plane_point: np.ndarray, plane_normal: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
         """Per-pixel hit points (H, W, 3) on a plane, and where the plane is in front (H, W)."""
         rays = self.pixel_rays()
         c = self.center
@@ -116,7 +117,7 @@ class PinholeCamera:
                 raise FileFormatError(path, f"{where}.{key}", "is missing") from None
             except (TypeError, ValueError):
                 raise FileFormatError(path, f"{where}.{key}", "must be numbers") from None
-            if shape is not None and a.shape != shape or not np.all(np.isfinite(a)):
+            if (shape is not None and a.shape != shape) or not np.all(np.isfinite(a)):
                 raise FileFormatError(path, f"{where}.{key}", f"must be finite numbers of shape {shape}")
             return a
 

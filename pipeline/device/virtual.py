@@ -15,6 +15,7 @@ import random
 import struct
 import threading
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,7 +37,7 @@ class Faults:
     drop_replies: apply the next N requests but lose their replies.
     garbage_replies: send random bytes (with fake sync markers) before the next N replies.
     corrupt_replies: flip a bit of the CRC of the next N replies.
-    answer_limit: answer this many more requests, then go silent (None: no limit).
+    answer_limit: answer this many more frames, then go silent (None: no limit).
     silent: answer nothing, apply nothing (a device that stopped).
     corrupt_slots: slots whose stored bytes get one bit flipped on upload (a bad memory cell).
     reply_delay_s: wait this long before each reply.
@@ -68,10 +69,17 @@ class Faults:
                 return False
             if self.answer_limit is not None:
                 if self.answer_limit <= 0:
-                    self.silent = True
+                    self.silent, self.answer_limit = True, None  # ``silent = False`` revives it
                     return False
                 self.answer_limit -= 1
             return True
+
+    def clear(self) -> None:
+        """No faults any more (the device answers normally again)."""
+        with self._lock:
+            self.drop_requests = self.drop_replies = self.garbage_replies = self.corrupt_replies = 0
+            self.answer_limit, self.silent, self.reply_delay_s = None, False, 0.0
+            self.corrupt_slots = set()
 
 
 class VirtualLedController:
@@ -146,6 +154,10 @@ class VirtualLedController:
                 self._errors += 1
             detail = self.max_payload if event.code == p.ErrorCode.FRAME_TOO_LONG else 0
             return self._deliver(p.nak_frame(event.seq, event.command, event.code, detail))
+        if event.command in (p.Command.ACK, p.Command.NAK):  # an echo: answering it could start a storm
+            with self._lock:
+                self._errors += 1
+            return None
         if self.faults.take("drop_requests"):
             return None
         crc = zlib.crc32(event.encode())
@@ -173,12 +185,12 @@ class VirtualLedController:
         cmd, seq, data = frame.command, frame.seq, frame.payload
         if frame.version != p.PROTOCOL_VERSION:
             return self._nak(seq, cmd, p.ErrorCode.BAD_VERSION, p.PROTOCOL_VERSION)
-        handlers = {
+        handlers: dict[int, Callable[[bytes], Result]] = {
             p.Command.INFO: self._info, p.Command.STATUS: self._status,
             p.Command.UPLOAD_PATTERN: self._upload, p.Command.CHECKSUM: self._checksum,
             p.Command.SHOW: self._show, p.Command.SET_LEDS: self._set_leds, p.Command.ALL_OFF: self._all_off,
         }
-        handler = handlers.get(cmd)  # type: ignore[call-overload]
+        handler = handlers.get(cmd)
         if handler is None:
             return self._nak(seq, cmd, p.ErrorCode.UNKNOWN_COMMAND, cmd)
         with self._lock:

@@ -10,8 +10,9 @@ GGX α (not squared) along the tangent t (αx) and along b = n × t (αy), Schli
   specularColor = ρs / max(ρs) colours F0 (F0 = 0.04 · specularColor · specular).
 * MaterialX standard_surface: roughness_anisotropy gives αx = r² / sqrt(1 - a),
   αy = r² sqrt(1 - a), so r = (αmax αmin)^(1/4), a = 1 - αmin / αmax (clamped there to 0.98),
-  and specular_rotation (a fraction of 360° about the normal, counter-clockwise) turns the
-  geometric tangent onto the axis of the larger α.
+  and specular_rotation (a fraction of 360°) turns the geometric tangent onto the axis of the
+  larger α. MaterialX's rotate3d (every code generator: v c + (v × axis) s) turns *clockwise*
+  seen from the normal's tip, so the rotation is -φ / 2π for an axis at azimuth φ.
 
 Every function is pure numpy over (H, W) or (H, W, 3) arrays so exporters and importers
 share one definition (and the round-trip tests exercise both directions).
@@ -67,10 +68,15 @@ def axis_angle(axis: np.ndarray) -> np.ndarray:
 
 
 def axis_from_angle(phi: np.ndarray, normal: np.ndarray) -> np.ndarray:
-    """World axis at azimuth φ of the mesh tangent plane, projected ⟂ to the shading normal."""
-    d = np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)], axis=-1)
+    """The unit vector ⟂ normal whose azimuth in the (x, y) plane is φ (inverse of axis_angle).
+
+    It is the intersection of the tangent plane with the vertical plane at azimuth φ:
+    (cos φ, sin φ, z) with z = -(nx cos φ + ny sin φ) / nz.
+    """
     n = _unit(normal)
-    return _unit(d - np.sum(d * n, axis=-1, keepdims=True) * n)
+    c, s = np.cos(phi), np.sin(phi)
+    z = -(n[..., 0] * c + n[..., 1] * s) / np.maximum(n[..., 2], 1e-6)
+    return _unit(np.stack([c, s, z], axis=-1))
 
 
 # ---- glTF 2.0 + KHR_materials_anisotropy + KHR_materials_specular ---------------------------
@@ -124,5 +130,10 @@ def mtlx_alphas(roughness: np.ndarray, anisotropy: np.ndarray) -> tuple[np.ndarr
 
 
 def mtlx_rotation(axis: np.ndarray) -> np.ndarray:
-    """specular_rotation in [0, 0.5): the major axis' azimuth as a fraction of a full turn."""
-    return axis_angle(axis) / (2 * np.pi)
+    """specular_rotation in [0, 0.5) that turns +x onto the axis (clockwise about +z, see above)."""
+    return np.mod(-axis_angle(axis), np.pi) / (2 * np.pi)
+
+
+def mtlx_axis_angle(rotation: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`mtlx_rotation`: the azimuth of the rotated tangent."""
+    return -2 * np.pi * np.asarray(rotation, dtype=np.float64)

@@ -147,16 +147,18 @@ def evaluate(geo: PointGeometry, frame: torch.Tensor, alpha_x: torch.Tensor, alp
 
 def rotate_frames(frame: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
     """Frames (N, 3, 3) turned by the rotation vectors ω (N, 3) given in their own axes."""
-    theta = torch.linalg.vector_norm(omega, dim=-1, keepdim=True)  # (N, 1)
-    k = omega / torch.clamp(theta, min=_EPS)
-    kx, ky, kz = k.unbind(-1)
-    zero = torch.zeros_like(kx)
-    kmat = torch.stack([torch.stack([zero, -kz, ky], -1), torch.stack([kz, zero, -kx], -1),
-                        torch.stack([-ky, kx, zero], -1)], dim=-2)
+    # Rodrigues, Q = I + sinc θ [ω]x + (1 - cos θ)/θ² [ω]x², smooth (and differentiable) at ω = 0
+    theta2 = torch.sum(omega * omega, dim=-1)
+    theta = torch.sqrt(torch.clamp(theta2, min=_EPS))
+    small = theta2 < 1e-8
+    a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / torch.clamp(theta2, min=_EPS))
+    wx, wy, wz = omega.unbind(-1)
+    zero = torch.zeros_like(wx)
+    kmat = torch.stack([torch.stack([zero, -wz, wy], -1), torch.stack([wz, zero, -wx], -1),
+                        torch.stack([-wy, wx, zero], -1)], dim=-2)
     eye = torch.eye(3, dtype=frame.dtype, device=frame.device).expand_as(kmat)
-    st = torch.sin(theta).unsqueeze(-1)
-    ct = (1.0 - torch.cos(theta)).unsqueeze(-1)
-    q = eye + st * kmat + ct * torch.bmm(kmat, kmat)
+    q = eye + a.view(-1, 1, 1) * kmat + b.view(-1, 1, 1) * torch.bmm(kmat, kmat)
     new = torch.bmm(q.transpose(1, 2), frame)
     return orthonormalise(new)
 

@@ -322,3 +322,18 @@ def load_model(name_or_path: str | Path, rig: Rig | None = None) -> LdaeModel:
     if rig is not None:
         model.check_rig(rig)
     return model
+
+
+def rig_of_model(model: LdaeModel, rig: str | None = None) -> Rig:
+    """The rig a model was made for: ``rig`` if given (checked), else by the model's rig name."""
+    from pipeline.rig import load_rig
+
+    name = rig if rig else str(model.sidecar.get("training", {}).get("rig") or model.rig_name)
+    try:
+        loaded = load_rig(name)
+    except LumistageError:
+        if rig:
+            raise
+        loaded = load_rig(model.rig_name)
+    model.check_rig(loaded)
+    return loaded

@@ -1,0 +1,132 @@
+"""``lumistage bench fit``: the batched fitter against scipy.optimize.least_squares per point."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("fit", help="batched LM fitter vs scipy least_squares: points/s and errors",
+                       description="Fit the same synthetic lumitexels (Sec. 5.2 parameters, "
+                       "rendered; points whose lumitexel is all zero are left out) with the "
+                       "batched fitter and with scipy.optimize.least_squares one point at a "
+                       "time (same model, bounds and start), and print speed and errors.")
+    p.add_argument("--rig", default="kang2018-gt", help="built-in rig name or rig file")
+    p.add_argument("--points", type=int, default=1000, help="points for the batched fitter")
+    p.add_argument("--scipy-points", type=int, default=None,
+                   help="the first K of those also fitted by scipy (default: min(points, 60))")
+    p.add_argument("--noise", type=float, default=0.0, help="multiplicative noise sigma, e.g. 0.01")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--device-torch", dest="torch_device", default="cpu", help="cpu, cuda, auto")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=run)
+
+
+def _scipy_fit(rig: Any, lumitexels: Any, positions: Any) -> tuple[dict[str, Any], float, Any]:
+    import time
+
+    import numpy as np
+    import torch
+
+    from pipeline.fit.lm import LmSettings
+    from pipeline.fit.model import point_geometry
+    from pipeline.fit.reference import PointProblem, as_fit, fit_point, start_vector
+    from pipeline.fit.start import best_start
+    from pipeline.lumitexel import RigTensors
+
+    settings = LmSettings()
+    rt = RigTensors.from_rig(rig, "cpu", torch.float32)
+    y = torch.as_tensor(lumitexels)
+    with torch.no_grad():
+        geo = point_geometry(rt, torch.as_tensor(positions))
+        s0 = best_start(geo, y, settings)  # the batched fitter's start (not timed)
+    geo64 = [a.double().numpy() for a in (geo.wi, geo.h, geo.wo, geo.led_factor, geo.fresnel)]
+    y64 = y.double().numpy()
+    frames = s0.frame.double().numpy()
+    out, residual = [], []
+    t0 = time.perf_counter()
+    for i in range(y.shape[0]):
+        prob = PointProblem(geo64[0][i].T, geo64[1][i].T, geo64[2][i], geo64[3][i], geo64[4][i], y64[i])
+        x0 = start_vector(frames[i, 2], frames[i, 0], float(s0.log_ax[i].exp()),
+                          float(s0.log_ay[i].exp()), float(s0.rho_d[i]), float(s0.rho_s[i]))
+        x = fit_point(prob, x0, settings.alpha_min, settings.alpha_max, settings.normal_z_min)
+        out.append(as_fit(x))
+        residual.append(np.linalg.norm(prob.residual(x)) / max(np.linalg.norm(y64[i]), 1e-30))
+    dt = time.perf_counter() - t0
+    fit = {k: np.array([o[k] for o in out]) for k in out[0]}
+    return fit, dt, np.array(residual)
+
+
+def _errors(truth: dict[str, Any], fit: dict[str, Any], residual: Any) -> dict[str, float]:
+    import numpy as np
+
+    from pipeline.fit.metrics import parameter_errors, summary
+
+    e = parameter_errors(truth, fit)
+    s = summary(e, truth["rho_s"], np.ones(len(residual), dtype=bool))
+    s["median_residual"] = float(np.median(residual))
+    return s
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    import numpy as np
+    import torch
+
+    from app.cli.common import print_json, torch_device
+    from pipeline.errors import LumistageError
+    from pipeline.fit import fit_lumitexels
+    from pipeline.fit.synthetic import synthetic_set
+    from pipeline.rig import load_rig
+
+    if args.points < 1:
+        raise LumistageError("--points must be at least 1")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch_device(args.torch_device)
+    rig = load_rig(args.rig)
+    # draw extra, keep the points that receive any light at all
+    data = synthetic_set(rig, int(args.points * 1.5) + 16, seed=args.seed, noise=args.noise)
+    keep = np.nonzero(data.visible)[0][: args.points]
+    truth = {k: v[keep] for k, v in data.truth.items()}
+    lum, pos = data.lumitexels[keep], data.positions[keep]
+    n = len(keep)
+    k = min(n, args.scipy_points if args.scipy_points is not None else 60)
+
+    fit_lumitexels(rig, lum[:16], pos[:16], device=device)  # warm up
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    result = fit_lumitexels(rig, lum, pos, device=device)
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    t_batched = time.perf_counter() - t0
+    batched_all = _errors(truth, result.arrays(), result.residual)
+    sub = {kk: v[:k] for kk, v in truth.items()}
+    batched_sub = _errors(sub, result.take(slice(0, k)).arrays(), result.residual[:k])
+
+    scipy_fit, t_scipy, scipy_res = _scipy_fit(rig, lum[:k], pos[:k])
+    scipy_errs = _errors(sub, scipy_fit, scipy_res)
+    bps, sps = n / t_batched, k / t_scipy
+    report = {
+        "rig": rig.name, "num_leds": rig.num_leds, "device": device,
+        "threads": torch.get_num_threads(), "noise": args.noise, "seed": args.seed,
+        "points": n, "scipy_points": k,
+        "batched_points_per_s": bps, "scipy_points_per_s": sps, "speedup": bps / sps,
+        "batched_seconds_per_1m_points_extrapolated": 1e6 / bps,
+        "batched": batched_all, "batched_on_scipy_points": batched_sub, "scipy": scipy_errs,
+    }
+    if args.json:
+        print_json(report)
+        return 0
+    print(f"{rig.name} ({rig.num_leds} LEDs), {device}, {report['threads']} threads, noise {args.noise}")
+    print(f"  batched: {bps:9.1f} points/s over {n} points  (1M points: ~{1e6 / bps / 60:.1f} min)")
+    print(f"  scipy  : {sps:9.2f} points/s over {k} points   speedup {bps / sps:.0f}x")
+    for name, errs in (("batched (same points)", batched_sub), ("scipy", scipy_errs)):
+        print(f"  {name:<22} median normal {errs['median_normal_deg']:.4f} deg, alpha rel "
+              f"{errs['median_alpha_rel']:.4f}, rho_d abs {errs['median_rho_d_abs']:.5f}, "
+              f"residual {errs['median_residual']:.5f}")
+    return 0

@@ -1,0 +1,105 @@
+"""``lumistage capture``: photograph a sample under a model's patterns (or one LED at a time)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "capture", help="capture an HDR session under the model's patterns (or OLAT)",
+        description="Upload and verify the lighting patterns, then for each one show it, bracket exposures, "
+        "merge to HDR and write one float OpenEXR into the session folder (manifest.json records "
+        "everything). --resume finishes an interrupted session.")
+    p.add_argument("--rig", default=None, help="rig name or file (default mini; on --resume the session's)")
+    p.add_argument("--model", default=None, help="model name (mini-16) or folder; not needed with --olat")
+    p.add_argument("--device", default="virtual", help="LED controller: a pyserial URL, or virtual (default)")
+    p.add_argument("--camera", default=None,
+                   help="virtual[:SAMPLE] (SAMPLE: brushed-metal, glossy-checker, leather, woven-fabric, "
+                   "colorchecker, diffuse-patch, or a maps folder) or opencv:INDEX (default virtual)")
+    p.add_argument("--out", required=True, help="session folder")
+    p.add_argument("--resume", action="store_true", help="finish the session in --out")
+    p.add_argument("--olat", action="store_true",
+                   help="one LED at a time: over kang2018-gt for the kang2018 rig, all LEDs otherwise")
+    p.add_argument("--olat-rig", default=None, help="rig whose LEDs OLAT samples (a subset of --rig)")
+    p.add_argument("--binning", type=int, default=1, help="virtual camera binning (2 = half resolution)")
+    p.add_argument("--seed", type=int, default=0, help="virtual camera noise seed")
+    p.add_argument("--gain", type=float, default=1.0, help="sensor gain")
+    p.add_argument("--exposure", type=float, default=None, help="longest exposure, s (default: metered)")
+    p.add_argument("--ratio", type=float, default=8.0, help="exposure ratio between bracket frames")
+    p.add_argument("--calibration", default=None, help="calibration.json whose camera model the session uses")
+    p.add_argument("--realtime", action="store_true", help="virtual camera takes as long as its exposures")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+    from pathlib import Path
+
+    from pipeline.acquisition.capture import run_capture
+    from pipeline.acquisition.hdr import BracketSettings
+    from pipeline.acquisition.session import Session
+    from pipeline.acquisition.setup import CameraSpec, model_patterns, open_capture_rig
+    from pipeline.errors import LumistageError
+    from pipeline.rig import load_rig
+
+    out = Path(args.out)
+    sample_maps = None
+    if args.resume:
+        session = Session.open(out)
+        rig = session.rig()
+        if args.rig and load_rig(args.rig).hash != rig.hash:
+            raise LumistageError(f"--rig {args.rig} differs from the rig of session {out}")
+        cam_info = session.manifest["camera"]
+        spec = CameraSpec.parse(args.camera or ("virtual" if cam_info["kind"] == "virtual"
+                                                else f"opencv:{cam_info.get('index', 0)}"))
+        if spec.kind == "virtual" and not args.camera:
+            sample_maps = session.ground_truth_maps()
+        binning = int(cam_info.get("binning", args.binning))
+        seed = args.seed + 7919 * len(session.completed())  # fresh noise for the retaken images
+    else:
+        rig = load_rig(args.rig or "mini")
+        spec = CameraSpec.parse(args.camera or "virtual")
+        binning, seed = args.binning, args.seed
+        if not args.olat and not args.model:
+            raise LumistageError("capture needs --model (or --olat)")
+    crig = open_capture_rig(rig, args.device, spec, binning=binning, seed=seed, gain=args.gain,
+                            sample_maps=sample_maps, realtime=args.realtime)
+    try:
+        cam = crig.camera
+        if not args.resume:
+            camera_model = _camera_model(args.calibration, rig, cam)
+            common = {"rig": rig, "camera": cam.describe(), "camera_model": camera_model,
+                      "ground_truth": crig.sample, "calibration": args.calibration}
+            if args.olat:
+                olat_rig = load_rig(args.olat_rig) if args.olat_rig else (
+                    load_rig("kang2018-gt") if rig.name == "kang2018" else rig)
+                session = Session.create(out, kind="olat", olat_rig=olat_rig, **common)
+            else:
+                patterns, model_info = model_patterns(args.model, rig)
+                session = Session.create(out, kind="patterns", patterns=patterns, model=model_info, **common)
+        bracket = BracketSettings(base_exposure_s=args.exposure, ratio=args.ratio) if args.exposure else None
+        for event in run_capture(session, cam, crig.controller, bracket=bracket):
+            if event.stage != "image" or event.done == event.total or event.done % 10 == 0:
+                print(f"[{event.done}/{event.total}] {event.message}", flush=True)
+            else:
+                sys.stdout.flush()
+    finally:
+        crig.close()
+    return 0
+
+
+def _camera_model(calibration: str | None, rig, cam):  # type: ignore[no-untyped-def]
+    from pipeline.acquisition.geometry import PinholeCamera
+
+    if calibration:
+        from pipeline.calibration.model import Calibration
+
+        cal = Calibration.load(calibration)
+        if cal.camera is None:
+            from pipeline.errors import LumistageError
+
+            raise LumistageError(f"{calibration}: holds no camera calibration "
+                                 "(run lumistage calibrate camera)")
+        return cal.camera.resized(cam.width, cam.height)
+    return PinholeCamera.from_rig(rig.camera).resized(cam.width, cam.height)

@@ -1,0 +1,52 @@
+"""``lumistage virtual-rig serve``: run a virtual LED controller on loopback until Ctrl-C."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "virtual-rig", help="serve a virtual LED controller (the protocol of docs/protocol.md)",
+        description="Run a virtual LED controller that speaks the Lumistage LED protocol, so that "
+        "captures and the studio can connect to it as to a real rig.")
+    sub = parser.add_subparsers(dest="virtual_rig_command", metavar="ACTION", required=True)
+    serve = sub.add_parser("serve", help="serve on loopback TCP (or a pty) until Ctrl-C")
+    serve.add_argument("--rig", default="mini", help="built-in rig name or rig file (default: mini)")
+    serve.add_argument("--port", type=int, default=0,
+                       help="TCP port on 127.0.0.1 (default 0: a free port, printed)")
+    serve.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal instead of TCP")
+    serve.add_argument("--slots", type=int, default=64, help="pattern slots of the controller (default 64)")
+    serve.set_defaults(func=run_serve)
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    import signal
+    import time
+
+    from pipeline.device import start_virtual_controller
+    from pipeline.errors import LumistageError
+    from pipeline.rig import load_rig
+
+    if not 0 <= args.port <= 65535:
+        raise LumistageError(f"--port: {args.port} is not a TCP port (0..65535)")
+    if not 1 <= args.slots <= 0xFFFE:
+        raise LumistageError(f"--slots: {args.slots} is not in 1..65534")
+    rig = load_rig(args.rig)
+    handle = start_virtual_controller(rig, port=None if args.pty else args.port, slots=args.slots)
+    print(f"virtual LED controller for rig {rig.name} ({rig.num_leds} LEDs, {args.slots} slots) "
+          f"at {handle.url}", flush=True)
+    print(f"connect with: --device {handle.url}   (Ctrl-C to stop)", flush=True)
+    def on_term(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)  # a service manager's stop is a Ctrl-C too
+    try:
+        while handle.running:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        handle.stop()
+    print("virtual LED controller stopped", flush=True)
+    return 0

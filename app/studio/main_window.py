@@ -1,0 +1,280 @@
+"""The studio's main window: the steps in order, the current session, the log and the errors.
+
+Left: the step list (state of each step at a glance). Centre: the current step's panel.
+Top: the session's name and folder, and the last error (one readable line, dismissable).
+Bottom: the log panel. The window owns the worker pool and waits for it on quit.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from PySide6.QtCore import Qt, QTimer
+from PySide6.QtGui import QAction, QCloseEvent, QKeySequence
+from PySide6.QtWidgets import (
+    QDockWidget,
+    QFileDialog,
+    QHBoxLayout,
+    QLabel,
+    QMainWindow,
+    QPushButton,
+    QSplitter,
+    QStackedWidget,
+    QVBoxLayout,
+    QWidget,
+)
+
+from app.studio.context import StudioContext
+from app.studio.errors import ErrorReport, ErrorSink
+from app.studio.log_panel import LogPanel, file_handler
+from app.studio.panels.base import Panel
+from app.studio.session_state import STEPS, Step, StudioState
+from app.studio.settings import Settings
+from app.studio.workers import WorkerPool
+from widgets.step_list import StepList
+
+log = logging.getLogger("lumistage.studio")
+
+
+def build_panels(ctx: StudioContext) -> dict[Step, Panel]:
+    from app.studio.panels.calibrate_panel import CalibratePanel
+    from app.studio.panels.capture_panel import CapturePanel
+    from app.studio.panels.export_panel import ExportPanel
+    from app.studio.panels.patterns_panel import PatternsPanel
+    from app.studio.panels.preview_panel import PreviewPanel
+    from app.studio.panels.reconstruct_panel import ReconstructPanel
+    from app.studio.panels.rig_panel import RigPanel
+
+    classes = (RigPanel, CalibratePanel, PatternsPanel, CapturePanel, ReconstructPanel,
+               PreviewPanel, ExportPanel)
+    return {cls.step: cls(ctx) for cls in classes}
+
+
+class MainWindow(QMainWindow):
+    def __init__(self, settings: Settings | None = None, connect_virtual: bool = True,
+                 install_hooks: bool = True, log_to_file: bool = True) -> None:
+        super().__init__()
+        self.setWindowTitle("Lumistage studio")
+        self.settings = settings or Settings()
+        self.sink = ErrorSink(self)
+        self.state = StudioState(self)
+        self.pool = WorkerPool(self)
+        self.ctx = StudioContext(self.state, self.pool, self.sink, self.settings)
+        self._hooks = install_hooks
+        if install_hooks:
+            self.sink.install()
+        self.log_panel = LogPanel()
+        self._log_handlers = [self.log_panel.handler]
+        if log_to_file:
+            try:
+                self._log_handlers.append(file_handler())
+            except OSError as exc:
+                log.warning("no log file: %s", exc)
+        root = logging.getLogger("lumistage")
+        root.setLevel(logging.INFO)
+        for h in self._log_handlers:
+            root.addHandler(h)
+
+        # header: session and the last error
+        self.session_label = QLabel()
+        self.session_label.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
+        self.jobs_label = QLabel("")
+        self.error_label = QLabel("")
+        self.error_label.setWordWrap(True)
+        self.error_label.setStyleSheet("QLabel { background: #8a1010; color: white; padding: 6px; "
+                                       "border-radius: 4px; }")
+        self.error_dismiss = QPushButton("Dismiss")
+        self.error_dismiss.setToolTip("Hide this message (it stays in the log)")
+        self.error_dismiss.clicked.connect(self.dismiss_error)
+        self.error_box = QWidget()
+        eb = QHBoxLayout(self.error_box)
+        eb.setContentsMargins(0, 0, 0, 0)
+        eb.addWidget(self.error_label, 1)
+        eb.addWidget(self.error_dismiss)
+        self.error_box.setVisible(False)
+        header = QWidget()
+        hl = QVBoxLayout(header)
+        hl.setContentsMargins(6, 4, 6, 0)
+        top = QHBoxLayout()
+        top.addWidget(self.session_label, 1)
+        top.addWidget(self.jobs_label)
+        hl.addLayout(top)
+        hl.addWidget(self.error_box)
+
+        # steps and panels
+        self.step_list = StepList([s.value for s in STEPS])
+        self.stack = QStackedWidget()
+        self.panels = build_panels(self.ctx)
+        for step in STEPS:
+            self.stack.addWidget(self.panels[step])
+        self.step_list.step_selected.connect(self._select_index)
+        split = QSplitter()
+        split.addWidget(self.step_list)
+        split.addWidget(self.stack)
+        split.setStretchFactor(1, 1)
+        central = QWidget()
+        cl = QVBoxLayout(central)
+        cl.setContentsMargins(0, 0, 0, 0)
+        cl.addWidget(header)
+        cl.addWidget(split, 1)
+        self.setCentralWidget(central)
+        dock = QDockWidget("Log", self)
+        dock.setObjectName("log")
+        dock.setWidget(self.log_panel)
+        dock.setFeatures(QDockWidget.DockWidgetFeature.DockWidgetMovable
+                         | QDockWidget.DockWidgetFeature.DockWidgetFloatable)
+        self.addDockWidget(Qt.DockWidgetArea.BottomDockWidgetArea, dock)
+        self.log_dock = dock
+
+        self.state.step_changed.connect(self._step_changed)
+        self.state.session_changed.connect(lambda _f: self._update_session())
+        self.sink.reported.connect(self.show_error)
+        self.pool.active_changed.connect(self._jobs_changed)
+        self._build_menus()
+        self._update_session()
+        self.resize(1280, 900)
+        geometry = self.settings.get("geometry")
+        if geometry:
+            self.restoreGeometry(geometry)
+        self.step_list.setCurrentRow(0)
+        self.statusBar().showMessage("ready")
+        # start on the remembered rig, connected to the virtual rig by default
+        rig_panel = self.panels[Step.RIG]
+        QTimer.singleShot(0, lambda: rig_panel.select_rig(self.settings.get("rig")))
+        if connect_virtual and self.settings.get("device_url") == "virtual":
+            QTimer.singleShot(0, rig_panel.connect_device)
+
+    # -- menus and shortcuts -----------------------------------------------------------
+    def _build_menus(self) -> None:
+        file_menu = self.menuBar().addMenu("&File")
+        self.recent_menu = None
+        for text, key, slot, tip in (
+            ("&New session…", QKeySequence.StandardKey.New, self.new_session,
+             "Choose a folder for a new capture session"),
+            ("&Open session…", QKeySequence.StandardKey.Open, self.open_session_dialog,
+             "Open an existing capture session folder"),
+            ("Open &maps…", QKeySequence("Ctrl+Shift+O"), self.open_maps_dialog,
+             "Open an SVBRDF maps folder straight into Preview"),
+        ):
+            action = QAction(text, self)
+            action.setShortcut(key)
+            action.setStatusTip(tip)
+            action.triggered.connect(slot)
+            file_menu.addAction(action)
+        self.recent_menu = file_menu.addMenu("Recent sessions")
+        self._fill_recent()
+        file_menu.addSeparator()
+        quit_action = QAction("&Quit", self)
+        quit_action.setShortcut(QKeySequence.StandardKey.Quit)
+        quit_action.triggered.connect(self.close)
+        file_menu.addAction(quit_action)
+        step_menu = self.menuBar().addMenu("&Steps")
+        for i, step in enumerate(STEPS):
+            action = QAction(f"&{i + 1} {step.value}", self)
+            action.setShortcut(QKeySequence(f"Ctrl+{i + 1}"))
+            action.triggered.connect(lambda _c=False, s=step: self.show_step(s))
+            step_menu.addAction(action)
+            self.addAction(action)
+        cancel = QAction("Cancel running jobs", self)
+        cancel.setShortcut(QKeySequence("Ctrl+."))
+        cancel.setStatusTip("Ask every running job to stop at its next step")
+        cancel.triggered.connect(self.pool.cancel_all)
+        step_menu.addSeparator()
+        step_menu.addAction(cancel)
+        view_menu = self.menuBar().addMenu("&View")
+        view_menu.addAction(self.log_dock.toggleViewAction())
+
+    def _fill_recent(self) -> None:
+        self.recent_menu.clear()
+        recent = self.settings.recent_sessions()
+        for folder in recent:
+            action = self.recent_menu.addAction(folder)
+            action.triggered.connect(lambda _c=False, f=folder: self.open_session(Path(f)))
+        self.recent_menu.setEnabled(bool(recent))
+
+    # -- steps -------------------------------------------------------------------------
+    def show_step(self, step: Step) -> None:
+        self.step_list.setCurrentRow(STEPS.index(step))
+
+    def _select_index(self, index: int) -> None:
+        if 0 <= index < len(STEPS):
+            self.stack.setCurrentIndex(index)
+
+    def current_step(self) -> Step:
+        return STEPS[self.stack.currentIndex()]
+
+    def _step_changed(self, step: Step, state, note: str) -> None:
+        self.step_list.set_state(STEPS.index(step), state.value, note)
+
+    # -- session -----------------------------------------------------------------------
+    def new_session(self) -> None:
+        root = self.settings.get("sessions_root")
+        folder = QFileDialog.getExistingDirectory(self, "Folder for the new session", root)
+        if folder:
+            self.panels[Step.CAPTURE].set_session_folder(Path(folder))
+            self.show_step(Step.CAPTURE)
+
+    def open_session_dialog(self) -> None:
+        folder = QFileDialog.getExistingDirectory(self, "Open a session folder",
+                                                  self.settings.get("sessions_root"))
+        if folder:
+            self.open_session(Path(folder))
+
+    def open_session(self, folder: Path) -> None:
+        self.panels[Step.CAPTURE].open_session(folder)
+
+    def open_maps_dialog(self) -> None:
+        folder = QFileDialog.getExistingDirectory(self, "Open an SVBRDF maps folder")
+        if folder:
+            self.open_maps(Path(folder))
+
+    def open_maps(self, folder: Path) -> None:
+        self.panels[Step.PREVIEW].open_maps(folder)
+        self.show_step(Step.PREVIEW)
+
+    def remember_session(self, folder: Path) -> None:
+        self.settings.add_recent_session(folder)
+        self._fill_recent()
+
+    def _update_session(self) -> None:
+        folder = self.state.session_folder
+        if folder is None:
+            self.session_label.setText("<b>Session:</b> none yet — it is created in step 4, Capture "
+                                       "(or File ▸ Open session, Ctrl+O)")
+        else:
+            self.session_label.setText(f"<b>Session:</b> {folder.name} &nbsp; <small>{folder}</small>")
+            self.remember_session(folder)
+        self.setWindowTitle(f"Lumistage studio — {self.state.session_name}")
+
+    # -- errors and jobs ---------------------------------------------------------------
+    def show_error(self, rep: ErrorReport) -> None:
+        self.error_label.setText(f"<b>{rep.title}:</b> {rep.message}")
+        self.error_label.setToolTip(rep.details[-3000:] if rep.details else rep.message)
+        self.error_box.setVisible(True)
+        self.statusBar().showMessage(f"{rep.title}: {rep.message}", 15000)
+
+    def dismiss_error(self) -> None:
+        self.error_box.setVisible(False)
+
+    def _jobs_changed(self, n: int) -> None:
+        names = ", ".join(sorted({w.name for w in self.pool.active}))
+        self.jobs_label.setText(f"running: {names}" if n else "")
+
+    # -- quit --------------------------------------------------------------------------
+    def closeEvent(self, event: QCloseEvent) -> None:
+        log.info("quitting: waiting for %d job(s)", len(self.pool.active))
+        for panel in self.panels.values():
+            panel.shutdown()
+        self.pool.shutdown()
+        self.state.disconnect_device()
+        self.settings.set("geometry", self.saveGeometry())
+        self.settings.sync()
+        if self._hooks:
+            self.sink.uninstall()
+        root = logging.getLogger("lumistage")
+        for h in self._log_handlers:
+            root.removeHandler(h)
+            if h is not self.log_panel.handler:
+                h.close()
+        super().closeEvent(event)

@@ -1,0 +1,1 @@
+"""One panel per capture step, in order."""

@@ -1,0 +1,99 @@
+"""The frame every step panel shares: a title, what to do next, a notice line, the content."""
+
+from __future__ import annotations
+
+import time
+
+from PySide6.QtCore import Qt
+from PySide6.QtWidgets import QFrame, QLabel, QProgressBar, QVBoxLayout, QWidget
+
+from app.studio.context import StudioContext
+from app.studio.session_state import Step, StepState
+
+
+def format_eta(seconds: float) -> str:
+    seconds = max(0, int(round(seconds)))
+    if seconds >= 3600:
+        return f"{seconds // 3600} h {seconds % 3600 // 60:02d} min"
+    if seconds >= 60:
+        return f"{seconds // 60} min {seconds % 60:02d} s"
+    return f"{seconds} s"
+
+
+class ProgressWithEta(QProgressBar):
+    """A progress bar whose text says done/total, and the time left from the rate so far."""
+
+    def __init__(self, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.setRange(0, 1)
+        self.setValue(0)
+        self.setTextVisible(True)
+        self.setFormat("idle")
+        self._t0 = 0.0
+
+    def begin(self, total: int = 1, what: str = "") -> None:
+        self._t0 = time.monotonic()
+        self.setRange(0, max(1, total))
+        self.setValue(0)
+        self.setFormat(f"{what} starting…" if what else "starting…")
+
+    def report(self, done: int, total: int, message: str = "") -> str:
+        self.setRange(0, max(1, total))
+        self.setValue(min(done, max(1, total)))
+        elapsed = time.monotonic() - self._t0
+        text = f"{done} / {total}"
+        if 0 < done < total and elapsed > 0:
+            text += f" — about {format_eta(elapsed / done * (total - done))} left"
+        elif done >= total:
+            text += f" — took {format_eta(elapsed)}"
+        if message:
+            text += f" — {message}"
+        self.setFormat(text.replace("%", "%%"))
+        return text
+
+    def end(self, text: str) -> None:
+        self.setFormat(text.replace("%", "%%"))
+
+
+class Panel(QWidget):
+    """Base of the step panels: ``body`` is where a panel puts its own widgets."""
+
+    step: Step
+    title = ""
+    help_text = ""
+
+    def __init__(self, ctx: StudioContext, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.ctx = ctx
+        self.state = ctx.state
+        heading = QLabel(f"<h2>{self.title}</h2>")
+        self.hint = QLabel(self.help_text)
+        self.hint.setWordWrap(True)
+        self.hint.setTextFormat(Qt.TextFormat.RichText)
+        self.notice = QLabel("")
+        self.notice.setWordWrap(True)
+        self.notice.setVisible(False)
+        self.notice.setFrameShape(QFrame.Shape.StyledPanel)
+        self.body = QVBoxLayout()
+        layout = QVBoxLayout(self)
+        layout.addWidget(heading)
+        layout.addWidget(self.hint)
+        layout.addWidget(self.notice)
+        layout.addLayout(self.body, 1)
+
+    def set_hint(self, text: str) -> None:
+        self.hint.setText(text)
+
+    def show_notice(self, text: str, kind: str = "warning") -> None:
+        """A coloured line at the top of the panel ("warning", "missing", "info", "" hides)."""
+        colours = {"warning": "#7a4b00", "missing": "#8a1010", "info": "#1d4f7a"}
+        self.notice.setVisible(bool(text))
+        self.notice.setText(text)
+        self.notice.setStyleSheet(f"QLabel {{ background: {colours.get(kind, '#333')}; color: white; "
+                                  "padding: 6px; border-radius: 4px; }")
+
+    def mark(self, state: StepState, note: str = "") -> None:
+        self.state.set_step(self.step, state, note)
+
+    def shutdown(self) -> None:
+        """Called on quit before the workers are waited for; panels stop their timers here."""

@@ -1,0 +1,281 @@
+"""Step 3, Patterns: load a model or train one (live L_auto), look at the patterns, upload them."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+from PySide6.QtWidgets import (
+    QComboBox,
+    QFileDialog,
+    QGroupBox,
+    QHBoxLayout,
+    QLabel,
+    QPushButton,
+    QSpinBox,
+    QSplitter,
+    QVBoxLayout,
+    QWidget,
+)
+
+from app.studio.panels.base import Panel, ProgressWithEta
+from app.studio.parts import need_attr
+from app.studio.session_state import Step, StepState
+from widgets.loss_plot import LossPlot
+from widgets.pattern_gallery import PatternGallery
+
+log = logging.getLogger("lumistage.studio.patterns")
+
+SHIPPED = ("mini-16", "mini-16-pca")
+
+
+def load_models(_token, name: str, rig):
+    """Worker job: the model, and its PCA baseline when one is shipped beside it."""
+    load_model = need_attr("pipeline.ldae.modelio", "load_model", "Loading a model")
+    model = load_model(name, rig)
+    baseline = None
+    if model.kind != "pca":
+        for candidate in (f"{name}-pca", str(Path(str(model.path)).with_name(Path(str(model.path)).name
+                                                                               + "-pca"))):
+            try:
+                baseline = load_model(candidate, rig)
+                break
+            except Exception:  # no baseline beside it: the gallery shows the learned patterns alone
+                continue
+    return model, baseline
+
+
+def train_job(token, run: Path, rig, patterns: int, steps: int):
+    """Worker job: ``pipeline.ldae.train.train`` as a generator; each event is a progress report."""
+    train = need_attr("pipeline.ldae.train", "train", "Training a model")
+    config_cls = need_attr("pipeline.ldae.config", "TrainConfig", "Training a model")
+    config = config_cls(rig=rig.path or rig.name, num_patterns=patterns, steps=steps,
+                        report_every=max(1, min(100, steps // 50)),
+                        validate_every=max(1, min(2000, steps // 5)),
+                        checkpoint_every=max(1, min(2000, steps // 5)),
+                        validation_size=min(10_000, max(1000, steps)), device="auto")
+    yield from train(run, config, resume=(run / "checkpoint" / "state.json").exists(),
+                     cancel=token.cancelled, rig=rig)
+    return run / "model"
+
+
+class PatternsPanel(Panel):
+    step = Step.PATTERNS
+    title = "3. Patterns"
+    help_text = ("Load the lighting patterns: the shipped model <b>mini-16</b> fits the mini rig. "
+                 "Or train a new model for this rig (the curve shows L_auto falling). Then "
+                 "<b>Upload to device</b>: every pattern is written to the controller and read back.")
+
+    def __init__(self, ctx, parent=None) -> None:
+        super().__init__(ctx, parent)
+        self.baseline = None
+        self.model_combo = QComboBox()
+        for name in SHIPPED:
+            self.model_combo.addItem(name, name)
+        self.model_combo.setToolTip("A shipped model, or a model folder (Browse)")
+        self.browse_button = QPushButton("Model folder…")
+        self.load_button = QPushButton("Load model")
+        self.load_button.setToolTip("Load the patterns and decoder; refuses a model made for another rig")
+        self.model_label = QLabel("no model loaded")
+        self.model_label.setWordWrap(True)
+        self.upload_button = QPushButton("Upload to device")
+        self.upload_button.setToolTip("Write every 8-bit pattern to the controller and verify its CRC-32")
+        self.upload_button.setEnabled(False)
+        self.upload_progress = ProgressWithEta()
+        self.train_patterns = QSpinBox()
+        self.train_patterns.setRange(1, 256)
+        self.train_patterns.setValue(16)
+        self.train_patterns.setToolTip("Number of lighting patterns (#) to learn")
+        self.train_steps = QSpinBox()
+        self.train_steps.setRange(10, 1_000_000)
+        self.train_steps.setSingleStep(1000)
+        self.train_steps.setValue(20_000)
+        self.train_steps.setToolTip("Training steps (the paper: 300,000; a CPU does a few hundred a second "
+                                    "on mini)")
+        self.train_button = QPushButton("Train")
+        self.train_cancel = QPushButton("Stop")
+        self.train_cancel.setToolTip("Stop training; a checkpoint is written so it can resume")
+        self.train_cancel.setEnabled(False)
+        self.train_progress = ProgressWithEta()
+        self.loss_plot = LossPlot(title="L_auto while training")
+        self.loss_plot.setMinimumHeight(180)
+        self.gallery = PatternGallery(thumb_width=200)
+        self.train_worker = None
+
+        load_box = QGroupBox("Model")
+        lb = QVBoxLayout(load_box)
+        r = QHBoxLayout()
+        r.addWidget(self.model_combo, 1)
+        r.addWidget(self.browse_button)
+        r.addWidget(self.load_button)
+        lb.addLayout(r)
+        lb.addWidget(self.model_label)
+        r2 = QHBoxLayout()
+        r2.addWidget(self.upload_button)
+        r2.addWidget(self.upload_progress, 1)
+        lb.addLayout(r2)
+        train_box = QGroupBox("Train a new model")
+        tb = QVBoxLayout(train_box)
+        r3 = QHBoxLayout()
+        r3.addWidget(QLabel("patterns"))
+        r3.addWidget(self.train_patterns)
+        r3.addWidget(QLabel("steps"))
+        r3.addWidget(self.train_steps)
+        r3.addWidget(self.train_button)
+        r3.addWidget(self.train_cancel)
+        tb.addLayout(r3)
+        tb.addWidget(self.train_progress)
+        tb.addWidget(self.loss_plot, 1)
+        left = QWidget()
+        ll = QVBoxLayout(left)
+        ll.setContentsMargins(0, 0, 0, 0)
+        ll.addWidget(load_box)
+        ll.addWidget(train_box, 1)
+        split = QSplitter()
+        split.addWidget(left)
+        split.addWidget(self.gallery)
+        split.setStretchFactor(1, 1)
+        self.body.addWidget(split, 1)
+
+        self.browse_button.clicked.connect(self._browse)
+        self.load_button.clicked.connect(lambda: self.load(self.model_combo.currentData()))
+        self.upload_button.clicked.connect(self.upload)
+        self.train_button.clicked.connect(self.start_training)
+        self.train_cancel.clicked.connect(self.stop_training)
+        self.state.device_changed.connect(lambda _c: self._enable())
+        self.state.rig_changed.connect(self._rig_changed)
+
+    def _enable(self) -> None:
+        self.upload_button.setEnabled(self.state.model is not None and self.state.client is not None)
+
+    def _rig_changed(self, rig) -> None:
+        if self.state.model is not None and self.state.model.rig_hash != rig.hash:
+            self.state.set_model(None)
+            self.gallery.set_patterns(rig, {})
+            self.model_label.setText("no model loaded (the rig changed)")
+            self.mark(StepState.ATTENTION, "load a model for this rig")
+
+    def _browse(self) -> None:
+        folder = QFileDialog.getExistingDirectory(self, "Model folder")
+        if folder:
+            self.model_combo.addItem(Path(folder).name, folder)
+            self.model_combo.setCurrentIndex(self.model_combo.count() - 1)
+
+    # -- load --------------------------------------------------------------------------
+    def load(self, name: str) -> None:
+        rig = self.state.rig
+        if rig is None:
+            self.show_notice("Load a rig first (step 1).")
+            return
+        self.load_button.setEnabled(False)
+        self.mark(StepState.RUNNING, f"loading {name}")
+        self.ctx.run("load model", load_models, name, rig, on_return=self._loaded,
+                     on_error=lambda _e: self.mark(StepState.ATTENTION, "the model could not be loaded"),
+                     on_finish=lambda: self.load_button.setEnabled(True),
+                     context=f"Loading model {name}")
+
+    def _loaded(self, result) -> None:
+        model, baseline = result
+        self.baseline = baseline
+        self.state.set_model(model)
+        self.ctx.settings.set("model", str(model.path) if Path(str(model.path)).name not in SHIPPED
+                              else Path(str(model.path)).name)
+        metrics = model.sidecar.get("metrics", {}) if hasattr(model, "sidecar") else {}
+        val = metrics.get("val_l_auto_uint8")
+        self.model_label.setText(
+            f"<b>{Path(str(model.path)).name}</b> ({getattr(model, 'kind', 'ldae')}): {model.num_patterns} "
+            f"patterns for rig {model.rig_name}, {model.num_leds} LEDs"
+            + (f"; validation L_auto (8-bit) {val:.4f}" if isinstance(val, float) else "")
+            + f"<br><small>{model.path} — sha256 {model.sha256[:12]}</small>")
+        columns = {f"learned ({Path(str(model.path)).name})": (self._float(model), model.patterns_uint8())}
+        if baseline is not None:
+            columns[f"PCA ({Path(str(baseline.path)).name})"] = (self._float(baseline),
+                                                                 baseline.patterns_uint8())
+        self.gallery.set_patterns(self.state.rig, columns)
+        self.show_notice("" if baseline is not None else
+                         "No PCA baseline beside this model, so the learned patterns are shown alone.",
+                         "info")
+        self._enable()
+        log.info("model %s loaded (%d patterns)", model.path, model.num_patterns)
+        self.mark(StepState.ATTENTION if self.state.client is not None else StepState.ATTENTION,
+                  f"{Path(str(model.path)).name} loaded — upload to the device")
+
+    @staticmethod
+    def _float(model):
+        return model.patterns_float() if hasattr(model, "patterns_float") else None
+
+    # -- upload ------------------------------------------------------------------------
+    def upload(self) -> None:
+        model, client = self.state.model, self.state.client
+        if model is None or client is None:
+            return
+        patterns = model.patterns_uint8()
+        self.upload_button.setEnabled(False)
+        self.upload_progress.begin(len(patterns), "uploading")
+        self.mark(StepState.RUNNING, "uploading patterns")
+
+        def job(token):
+            client.upload_and_verify(patterns, progress=token.progress)
+            return len(patterns)
+
+        def progress(value) -> None:
+            if isinstance(value, tuple) and len(value) >= 2:
+                self.upload_progress.report(int(value[0]), int(value[1]), "uploaded and verified")
+
+        self.ctx.run("upload patterns", job, on_yield=progress, on_return=self._uploaded,
+                     on_error=lambda _e: self.mark(StepState.ATTENTION, "upload failed"),
+                     on_finish=self._enable, context="Uploading the patterns")
+
+    def _uploaded(self, n: int) -> None:
+        self.upload_progress.report(n, n, "all verified")
+        self.state.patterns_uploaded = True
+        log.info("%d patterns uploaded and verified", n)
+        self.mark(StepState.DONE, f"{n} patterns on the device")
+
+    # -- training ----------------------------------------------------------------------
+    def start_training(self) -> None:
+        rig = self.state.rig
+        if rig is None:
+            self.show_notice("Load a rig first (step 1).")
+            return
+        n, steps = self.train_patterns.value(), self.train_steps.value()
+        root = Path(self.ctx.settings.get("sessions_root")) / "training"
+        run = root / f"{rig.name}-{n}-{time.strftime('%Y%m%d-%H%M%S')}"
+        self.loss_plot.clear()
+        self.train_progress.begin(steps, "training")
+        self.train_button.setEnabled(False)
+        self.train_cancel.setEnabled(True)
+        self.mark(StepState.RUNNING, f"training {n} patterns")
+        log.info("training %d patterns for %s in %s", n, rig.name, run)
+        self.train_worker = self.ctx.run("train", train_job, run, rig, n, steps,
+                                         on_yield=self._train_event, on_return=self._trained,
+                                         on_cancel=lambda: self.mark(StepState.ATTENTION,
+                                                                     "training stopped"),
+                                         on_error=lambda _e: self.mark(StepState.ATTENTION,
+                                                                       "training failed"),
+                                         on_finish=self._train_finished, context="Training")
+
+    def _train_event(self, event) -> None:
+        kind = getattr(event, "kind", "")
+        if kind == "progress":
+            self.loss_plot.add_point(event.step, event.l_auto, "train")
+            self.train_progress.report(event.step, event.total, f"L_auto {event.l_auto:.4f}")
+        elif kind == "validation":
+            self.loss_plot.add_point(event.step, event.l_auto, "validation")
+            log.info("%s", event.message)
+
+    def _trained(self, model_folder: Path) -> None:
+        log.info("training done: %s", model_folder)
+        self.model_combo.addItem(Path(model_folder).parent.name, str(model_folder))
+        self.model_combo.setCurrentIndex(self.model_combo.count() - 1)
+        self.load(str(model_folder))
+
+    def stop_training(self) -> None:
+        if self.train_worker is not None:
+            self.train_worker.cancel()
+
+    def _train_finished(self) -> None:
+        self.train_button.setEnabled(True)
+        self.train_cancel.setEnabled(False)
+        self.train_worker = None

@@ -1,0 +1,199 @@
+"""Step 6, Preview: the maps relit in real time, the parameter maps, and the ground-truth comparison.
+
+The viewport is ``widgets.relight_view.RelightView`` (moderngl, the pipeline's BRDF). When the
+session has ground-truth maps (a virtual capture) the comparison renders both with
+``pipeline.render.render_maps`` under one novel light and view, as the demo does, and shows
+PSNR and SSIM from ``pipeline.metrics.compare_renders``.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+from PySide6.QtWidgets import (
+    QComboBox,
+    QGridLayout,
+    QHBoxLayout,
+    QLabel,
+    QPushButton,
+    QTabWidget,
+    QVBoxLayout,
+    QWidget,
+)
+
+from app.studio.panels.base import Panel
+from app.studio.parts import has_part, need_attr
+from app.studio.session_state import Step, StepState
+from widgets._qimage import rgb_to_qimage
+from widgets.image_canvas import ImageCanvas
+from widgets.map_viewer import MapViewer
+
+log = logging.getLogger("lumistage.studio.preview")
+
+# Novel lights and view for the comparison (not rig LEDs; the view is not the rig camera).
+COMPARE_LIGHTS = {
+    "point light, front-left above": "point:-80,-120,160",
+    "point light, grazing from the right": "point:180,20,60",
+    "disk light overhead, 40 mm radius": "disk:0,0,200,40",
+}
+COMPARE_VIEW = (60.0, -150.0, 220.0)
+
+
+def _resample(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    if img.shape[:2] == shape:
+        return img
+    return cv2.resize(img, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+
+
+def compare_job(_token, maps, truth, light_text: str, view):
+    """Renders of the ground truth, the reconstruction and their difference, with the metrics."""
+    render = need_attr("pipeline.render", "render_maps", "Rendering")
+    parse = need_attr("pipeline.render", "parse_light", "Rendering")
+    compare = need_attr("pipeline.metrics", "compare_renders", "Comparing renders")
+    light = parse(light_text)
+    test = render(maps, light, view)
+    ref = _resample(render(truth, light, view), test.shape[:2])
+    if maps.mask is not None:
+        ref = ref * maps.mask[..., None]
+    metrics = compare(ref, test)
+    scale = metrics["exposure_scale"]
+    disp = lambda x: np.round(np.clip(_srgb(x * scale), 0, 1) * 255).astype(np.uint8)  # noqa: E731
+    diff = np.abs(test - ref) * scale
+    diff8 = np.round(np.clip(diff * 4, 0, 1) * 255).astype(np.uint8)
+    return disp(ref), disp(test), diff8, metrics
+
+
+def _srgb(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+class PreviewPanel(Panel):
+    step = Step.PREVIEW
+    title = "6. Preview"
+    help_text = ("Look at the material: drag in the viewport to move the light, change the disk light's "
+                 "radius and power, orbit the view. <b>Compare</b> renders the reconstruction beside the "
+                 "ground truth when the session has one.")
+
+    def __init__(self, ctx, parent=None) -> None:
+        super().__init__(ctx, parent)
+        self.maps = None
+        self.truth = None
+        self.tabs = QTabWidget()
+        self.relight = None
+        self.relight_host = QWidget()
+        self.relight_layout = QVBoxLayout(self.relight_host)
+        self.relight_message = QLabel("")
+        self.relight_message.setWordWrap(True)
+        self.relight_layout.addWidget(self.relight_message)
+        self.viewer = MapViewer()
+        compare = QWidget()
+        cl = QVBoxLayout(compare)
+        self.light_combo = QComboBox()
+        for text, spec in COMPARE_LIGHTS.items():
+            self.light_combo.addItem(f"{text} ({spec})", spec)
+        self.compare_button = QPushButton("Compare")
+        self.compare_button.setToolTip("Render ground truth and reconstruction under this light and a novel "
+                                       f"view at {COMPARE_VIEW} mm")
+        self.compare_label = QLabel("no ground truth: the comparison needs a virtual-camera session")
+        self.compare_label.setWordWrap(True)
+        self.compare_canvases = [ImageCanvas(placeholder=t) for t in
+                                 ("ground truth", "reconstruction", "|difference| x 4")]
+        r = QHBoxLayout()
+        r.addWidget(self.light_combo, 1)
+        r.addWidget(self.compare_button)
+        cl.addLayout(r)
+        cl.addWidget(self.compare_label)
+        grid = QGridLayout()
+        for i, (t, c) in enumerate(zip(("ground truth", "reconstruction", "|difference| x 4"),
+                                       self.compare_canvases, strict=True)):
+            grid.addWidget(QLabel(t), 0, i)
+            grid.addWidget(c, 1, i)
+        cl.addLayout(grid, 1)
+        self.tabs.addTab(self.relight_host, "Relight")
+        self.tabs.addTab(self.viewer, "Parameter maps")
+        self.tabs.addTab(compare, "Compare with ground truth")
+        self.body.addWidget(self.tabs, 1)
+        self.compare_button.clicked.connect(self.compare)
+        self.compare_button.setEnabled(False)
+        self.state.maps_changed.connect(self._maps_changed)
+        self._make_relight()
+
+    def _make_relight(self) -> None:
+        if not has_part("widgets.relight_view"):
+            self.relight_message.setText("The relight viewport is not available in this build: "
+                                         "widgets/relight_view.py is missing. The parameter maps and the "
+                                         "comparison work without it.")
+            return
+        try:
+            from widgets.relight_view import RelightView
+
+            self.relight = RelightView()
+        except Exception as exc:
+            self.ctx.sink.report(exc, "The relight viewport")
+            self.relight_message.setText(f"The relight viewport could not start: {exc}")
+            return
+        self.relight_message.setVisible(False)
+        self.relight_layout.addWidget(self.relight, 1)
+
+    def open_maps(self, folder: Path) -> None:
+        self.state.set_maps(Path(folder))
+
+    def _maps_changed(self, folder) -> None:
+        if folder is None:
+            return
+        from pipeline.svbrdf import load_maps
+
+        try:
+            self.maps = load_maps(folder)
+        except Exception as exc:
+            self.ctx.sink.report(exc, "Opening the maps")
+            self.mark(StepState.ATTENTION, "the maps could not be read")
+            return
+        self.viewer.set_maps(self.maps, Path(folder).name)
+        if self.relight is not None:
+            try:
+                self.relight.set_maps(self.maps)
+            except Exception as exc:
+                self.ctx.sink.report(exc, "The relight viewport")
+        self.truth = self._find_truth(Path(folder))
+        self.compare_button.setEnabled(self.truth is not None)
+        self.compare_label.setText("ground truth found: press Compare" if self.truth is not None else
+                                   "no ground truth: the comparison needs a virtual-camera session")
+        self.mark(StepState.DONE, f"{Path(folder).name}")
+
+    def _find_truth(self, folder: Path):
+        """The session's ground truth: the maps folder's session, or the one the studio has open."""
+        from pipeline.svbrdf import load_maps
+
+        for candidate in (folder.parent / "ground_truth",
+                          (self.state.session_folder or folder.parent) / "ground_truth"):
+            if (candidate / "maps.json").exists():
+                try:
+                    return load_maps(candidate)
+                except Exception as exc:
+                    self.ctx.sink.report(exc, "Reading the ground truth")
+        return None
+
+    def compare(self) -> None:
+        if self.maps is None or self.truth is None:
+            return
+        self.compare_button.setEnabled(False)
+        self.compare_label.setText("rendering…")
+        self.ctx.run("compare", compare_job, self.maps, self.truth, self.light_combo.currentData(),
+                     COMPARE_VIEW, on_return=self._compared,
+                     on_finish=lambda: self.compare_button.setEnabled(True), context="Comparison")
+
+    def _compared(self, result) -> None:
+        ref, test, diff, metrics = result
+        for canvas, img in zip(self.compare_canvases, (ref, test, diff), strict=True):
+            canvas.set_image(rgb_to_qimage(img))
+        self.last_metrics = metrics
+        self.compare_label.setText(f"PSNR {metrics['psnr_db']:.2f} dB, SSIM {metrics['ssim']:.3f} "
+                                   f"(sRGB display, exposure x{metrics['exposure_scale']:.3g}); "
+                                   f"light {self.light_combo.currentData()}, view {COMPARE_VIEW} mm")
+        log.info("comparison: %s", self.compare_label.text())

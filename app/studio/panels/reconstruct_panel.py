@@ -1,0 +1,156 @@
+"""Step 5, Reconstruct: decode every pixel with the session's model and fit the BRDF, into maps.
+
+Runs ``pipeline.reconstruct.reconstruct_session`` on a worker with its progress and cancel
+callbacks; a cancelled run resumes (the pipeline keeps finished chunks).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from PySide6.QtWidgets import QComboBox, QHBoxLayout, QLabel, QLineEdit, QPushButton
+
+from app.studio.panels.base import Panel, ProgressWithEta
+from app.studio.parts import need_attr
+from app.studio.session_state import Step, StepState
+from widgets.map_viewer import MapViewer
+
+log = logging.getLogger("lumistage.studio.reconstruct")
+
+
+def progress_numbers(value) -> tuple[int, int, str] | None:
+    """(done, total, message) from what a pipeline progress callback passes."""
+    if isinstance(value, tuple) and len(value) >= 2 and all(isinstance(v, int | float) for v in value[:2]):
+        msg = str(value[2]) if len(value) > 2 else ""
+        return int(value[0]), int(value[1]), msg
+    done, total = getattr(value, "done", None), getattr(value, "total", None)
+    if done is not None and total is not None:
+        return int(done), int(total), str(getattr(value, "message", "") or "")
+    return None
+
+
+def reconstruct_job(token, session: Path, out: Path, device: str):
+    reconstruct_session = need_attr("pipeline.reconstruct", "reconstruct_session", "Reconstruction")
+    result = reconstruct_session(session, out, device=device, progress=token.progress,
+                                 cancel=token.cancelled, resume=True)
+    if hasattr(result, "__next__"):  # a generator-style implementation
+        for event in result:
+            token.progress(event)
+            token.checkpoint()
+        result = out
+    from pipeline.svbrdf import load_maps
+
+    folder = Path(result) if result is not None else out
+    return folder, load_maps(folder)
+
+
+class ReconstructPanel(Panel):
+    step = Step.RECONSTRUCT
+    title = "5. Reconstruct"
+    help_text = ("<b>Reconstruct</b> turns the session's photographs into SVBRDF maps: every pixel's "
+                 "measurements are decoded into a lumitexel and fitted with an anisotropic GGX BRDF. "
+                 "Cancel keeps finished work; Reconstruct again continues.")
+
+    def __init__(self, ctx, parent=None) -> None:
+        super().__init__(ctx, parent)
+        self.worker = None
+        self.session_label = QLabel("no session — capture one in step 4 or open one (Ctrl+O)")
+        self.out_edit = QLineEdit()
+        self.out_edit.setToolTip("Where the maps folder is written (default: the session's maps/)")
+        self.device = QComboBox()
+        self.device.addItem("auto (CUDA when present)", "auto")
+        self.device.addItem("CPU", "cpu")
+        self.device.setToolTip("Where decode and fit run")
+        self.start_button = QPushButton("Reconstruct")
+        self.start_button.setToolTip("Decode and fit every pixel of the session")
+        self.cancel_button = QPushButton("Cancel")
+        self.cancel_button.setEnabled(False)
+        self.progress = ProgressWithEta()
+        self.viewer = MapViewer()
+        r = QHBoxLayout()
+        r.addWidget(QLabel("maps folder"))
+        r.addWidget(self.out_edit, 1)
+        r.addWidget(self.device)
+        r.addWidget(self.start_button)
+        r.addWidget(self.cancel_button)
+        self.body.addWidget(self.session_label)
+        self.body.addLayout(r)
+        self.body.addWidget(self.progress)
+        self.body.addWidget(self.viewer, 1)
+        self.start_button.clicked.connect(self.start)
+        self.cancel_button.clicked.connect(self.cancel)
+        self.state.session_changed.connect(self._session_changed)
+        self._session_changed(None)
+
+    def _session_changed(self, folder) -> None:
+        if folder is None:
+            self.start_button.setEnabled(False)
+            return
+        self.session_label.setText(f"session <b>{Path(folder).name}</b> — {folder}")
+        self.out_edit.setText(str(Path(folder) / "maps"))
+        self.start_button.setEnabled(self.worker is None)
+        if (Path(folder) / "maps" / "maps.json").exists():
+            self._load_existing(Path(folder) / "maps")
+
+    def _load_existing(self, folder: Path) -> None:
+        from pipeline.svbrdf import load_maps
+
+        try:
+            maps = load_maps(folder)
+        except Exception as exc:
+            self.ctx.sink.report(exc, "Reading the maps")
+            return
+        self.viewer.set_maps(maps, folder.name)
+        self.state.set_maps(folder)
+        self.mark(StepState.DONE, "maps on disk")
+
+    def start(self) -> None:
+        folder = self.state.session_folder
+        if folder is None:
+            return
+        out = Path(self.out_edit.text() or folder / "maps")
+        device = self.device.currentData()
+        if device == "auto":
+            import torch
+
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        self.progress.begin(1, "reconstruction")
+        self.start_button.setEnabled(False)
+        self.cancel_button.setEnabled(True)
+        self.mark(StepState.RUNNING, "decoding and fitting")
+        log.info("reconstructing %s into %s on %s", folder, out, device)
+        self.worker = self.ctx.run("reconstruct", reconstruct_job, folder, out, device,
+                                   on_yield=self._progress, on_return=self._done,
+                                   on_cancel=lambda: self._stopped("cancelled — Reconstruct continues"),
+                                   on_error=lambda _e: self._stopped("failed — see the message above"),
+                                   on_finish=self._finished, context="Reconstruction")
+
+    def _progress(self, value) -> None:
+        numbers = progress_numbers(value)
+        if numbers is not None:
+            self.progress.report(*numbers)
+
+    def _done(self, result) -> None:
+        folder, maps = result
+        self.viewer.set_maps(maps, Path(folder).name)
+        self.progress.end(f"maps written to {folder}")
+        self.state.set_maps(Path(folder))
+        log.info("maps written: %s", folder)
+        self.mark(StepState.DONE, f"{maps.shape[1]} x {maps.shape[0]} texels")
+
+    def _stopped(self, why: str) -> None:
+        self.progress.end(why)
+        self.mark(StepState.ATTENTION, why.split(" — ")[0])
+
+    def _finished(self) -> None:
+        self.worker = None
+        self.start_button.setEnabled(self.state.session_folder is not None)
+        self.cancel_button.setEnabled(False)
+
+    def cancel(self) -> None:
+        if self.worker is not None:
+            self.worker.cancel()
+
+    def shutdown(self) -> None:
+        self.cancel()

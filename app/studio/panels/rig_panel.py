@@ -1,0 +1,335 @@
+"""Step 1, Rig: pick the rig, connect the LED controller (or the virtual rig), test LEDs."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+from PySide6.QtCore import QTimer
+from PySide6.QtWidgets import (
+    QComboBox,
+    QFileDialog,
+    QFormLayout,
+    QGroupBox,
+    QHBoxLayout,
+    QLabel,
+    QLineEdit,
+    QPlainTextEdit,
+    QPushButton,
+    QSpinBox,
+    QVBoxLayout,
+)
+
+from app.studio.errors import ErrorReport
+from app.studio.panels.base import Panel
+from app.studio.parts import find
+from app.studio.session_state import Step, StepState
+from widgets.led_layout_view import LedLayoutView
+
+log = logging.getLogger("lumistage.studio.rig")
+
+BUILTIN = ("mini", "kang2018-gt", "kang2018")
+DEVICE_MODULES = ("pipeline.device", "pipeline.device.client", "pipeline.device.server")
+
+
+def open_device(token, rig, url: str):
+    """Worker job: start the virtual controller when asked, open the client, read INFO/STATUS."""
+    client_cls = find("LedControllerClient", DEVICE_MODULES, "Connecting to an LED controller")
+    handle = None
+    if url.strip().lower() == "virtual":
+        start = find("start_virtual_controller", DEVICE_MODULES, "The virtual rig")
+        handle = start(rig)
+        url = handle.url
+    try:
+        client = client_cls.open(url)
+        info = client.info()
+        status = client.status()
+    except BaseException:
+        if handle is not None:
+            handle.stop()
+        raise
+    if info.num_leds != rig.num_leds:
+        client.close()
+        if handle is not None:
+            handle.stop()
+        from pipeline.errors import DeviceError
+
+        raise DeviceError(f"{url}: the controller drives {info.num_leds} LEDs but rig {rig.name!r} "
+                          f"has {rig.num_leds}; pick the rig that matches the hardware")
+    return client, handle, url, info, status
+
+
+class RigPanel(Panel):
+    step = Step.RIG
+    title = "1. Rig"
+    help_text = ("Pick the rig that describes your light box, then <b>Connect</b> to its LED controller. "
+                 "Type <code>virtual</code> to use the built-in virtual rig (no hardware). "
+                 "Use <b>Light LED</b> or <b>Show pattern</b> to check that the LEDs answer.")
+
+    def __init__(self, ctx, parent=None) -> None:
+        super().__init__(ctx, parent)
+        s = ctx.settings
+        # rig
+        self.rig_combo = QComboBox()
+        self.rig_combo.setEditable(False)
+        for name in BUILTIN:
+            self.rig_combo.addItem(name, name)
+        self.rig_combo.setToolTip("Built-in rigs: mini (640 LEDs, fast on a CPU), kang2018-gt (2,560), "
+                                  "kang2018 (10,240, the paper's box)")
+        self.rig_browse = QPushButton("Rig file…")
+        self.rig_browse.setToolTip("Load a rig definition file (format lumistage-rig)")
+        self.rig_label = QLabel("")
+        self.rig_label.setWordWrap(True)
+        # device
+        self.url_edit = QLineEdit(s.get("device_url"))
+        self.url_edit.setToolTip("virtual, a serial port (/dev/ttyUSB0, COM3) or any pyserial URL "
+                                 "(socket://host:port)")
+        self.connect_button = QPushButton("Connect")
+        self.connect_button.setToolTip("Open the controller and read its INFO and STATUS")
+        self.disconnect_button = QPushButton("Disconnect")
+        self.disconnect_button.setEnabled(False)
+        self.refresh_button = QPushButton("Refresh status")
+        self.refresh_button.setEnabled(False)
+        self.info_text = QPlainTextEdit()
+        self.info_text.setReadOnly(True)
+        self.info_text.setMaximumHeight(150)
+        self.info_text.setPlaceholderText("not connected")
+        # tests
+        self.led_spin = QSpinBox()
+        self.led_spin.setToolTip("LED index in lumitexel order (click an LED in the picture to pick it)")
+        self.value_spin = QSpinBox()
+        self.value_spin.setRange(0, 255)
+        self.value_spin.setValue(255)
+        self.value_spin.setToolTip("PWM value 0..255")
+        self.led_button = QPushButton("Light LED")
+        self.led_button.setToolTip("Switch on only this LED (all others off)")
+        self.pattern_spin = QSpinBox()
+        self.pattern_spin.setRange(1, 1)
+        self.pattern_button = QPushButton("Show pattern")
+        self.pattern_button.setToolTip("Upload the loaded model's pattern to slot 0 and show it")
+        self.off_button = QPushButton("All off")
+        self.layout_view = LedLayoutView(title="what the LEDs show now (PWM / 255)")
+        self.layout_view.clicked.connect(self.led_spin.setValue)
+        self.hover_label = QLabel("hover an LED to see its index, board and value")
+
+        rig_box = QGroupBox("Rig")
+        rf = QHBoxLayout(rig_box)
+        rf.addWidget(self.rig_combo)
+        rf.addWidget(self.rig_browse)
+        rf.addWidget(self.rig_label, 1)
+        dev_box = QGroupBox("LED controller")
+        df = QVBoxLayout(dev_box)
+        row = QHBoxLayout()
+        row.addWidget(QLabel("device"))
+        row.addWidget(self.url_edit, 1)
+        row.addWidget(self.connect_button)
+        row.addWidget(self.disconnect_button)
+        row.addWidget(self.refresh_button)
+        df.addLayout(row)
+        df.addWidget(self.info_text)
+        test_box = QGroupBox("Test the LEDs")
+        tf = QFormLayout(test_box)
+        r1 = QHBoxLayout()
+        r1.addWidget(self.led_spin)
+        r1.addWidget(QLabel("value"))
+        r1.addWidget(self.value_spin)
+        r1.addWidget(self.led_button)
+        r1.addWidget(self.off_button)
+        tf.addRow("LED", r1)
+        r2 = QHBoxLayout()
+        r2.addWidget(self.pattern_spin)
+        r2.addWidget(self.pattern_button)
+        r2.addStretch(1)
+        tf.addRow("pattern", r2)
+        top = QHBoxLayout()
+        left = QVBoxLayout()
+        left.addWidget(rig_box)
+        left.addWidget(dev_box)
+        left.addWidget(test_box)
+        left.addStretch(1)
+        top.addLayout(left, 1)
+        right = QVBoxLayout()
+        right.addWidget(self.layout_view, 1)
+        right.addWidget(self.hover_label)
+        top.addLayout(right, 1)
+        self.body.addLayout(top, 1)
+
+        self.rig_combo.currentIndexChanged.connect(lambda _i: self.load_rig(self.rig_combo.currentData()))
+        self.rig_browse.clicked.connect(self._browse_rig)
+        self.connect_button.clicked.connect(self.connect_device)
+        self.disconnect_button.clicked.connect(self.disconnect_device)
+        self.refresh_button.clicked.connect(self.refresh_status)
+        self.led_button.clicked.connect(self.light_led)
+        self.pattern_button.clicked.connect(self.show_pattern)
+        self.off_button.clicked.connect(self.all_off)
+        self.layout_view.hovered.connect(self._hovered)
+        self.state.model_changed.connect(self._model_changed)
+        self.state.device_changed.connect(self._device_changed)
+        # a virtual controller's LEDs can be watched live
+        self.watch = QTimer(self)
+        self.watch.setInterval(250)
+        self.watch.timeout.connect(self._watch_leds)
+        self._device_changed(None)
+
+    # -- rig ---------------------------------------------------------------------------
+    def load_rig(self, name_or_path: str) -> None:
+        from pipeline.rig import load_rig
+
+        if self.state.client is not None and self.state.rig is not None:
+            self.disconnect_device()
+        try:
+            rig = load_rig(name_or_path)
+        except Exception as exc:
+            self.ctx.sink.report(exc, "Loading the rig")
+            self.mark(StepState.ATTENTION, "the rig could not be loaded")
+            return
+        self.state.set_rig(rig)
+        self.ctx.settings.set("rig", name_or_path)
+        boards = ", ".join(f"{b.name} {b.columns}x{b.rows}" for b in rig.boards)
+        self.rig_label.setText(f"<b>{rig.name}</b>: {rig.num_leds} LEDs ({boards}); hash {rig.hash[:12]}")
+        self.led_spin.setRange(0, rig.num_leds - 1)
+        self.layout_view.set_rig(rig)
+        log.info("rig %s loaded (%d LEDs)", rig.name, rig.num_leds)
+        self.mark(StepState.ATTENTION, f"{rig.name} loaded — connect the controller")
+
+    def select_rig(self, name_or_path: str) -> None:
+        """Pick a built-in rig by name (or add and pick a rig file)."""
+        index = self.rig_combo.findData(name_or_path)
+        if index < 0:
+            self.rig_combo.addItem(Path(name_or_path).name, name_or_path)
+            index = self.rig_combo.count() - 1
+        if index == self.rig_combo.currentIndex():
+            self.load_rig(name_or_path)
+        else:
+            self.rig_combo.setCurrentIndex(index)
+
+    def _browse_rig(self) -> None:
+        path, _ = QFileDialog.getOpenFileName(self, "Rig file", "", "Rig files (*.json)")
+        if path:
+            self.select_rig(path)
+
+    # -- device ------------------------------------------------------------------------
+    def connect_device(self) -> None:
+        if self.state.rig is None:
+            self.ctx.sink.report_message(ErrorReport("Connect", "load a rig first"))
+            return
+        if self.state.client is not None:
+            self.disconnect_device()
+        url = self.url_edit.text().strip() or "virtual"
+        self.ctx.settings.set("device_url", url)
+        self.connect_button.setEnabled(False)
+        self.info_text.setPlainText(f"connecting to {url}…")
+        self.mark(StepState.RUNNING, f"connecting to {url}")
+        self.ctx.run("connect", open_device, self.state.rig, url,
+                     on_return=self._connected, on_error=self._connect_failed,
+                     on_finish=lambda: self.connect_button.setEnabled(True),
+                     context=f"Connecting to {url}")
+
+    def _connected(self, result) -> None:
+        client, handle, url, info, status = result
+        self.state.set_device(client, url, handle)
+        self._show_info(info, status)
+        where = "virtual rig" if handle is not None else url
+        log.info("connected to %s: %s, %d LEDs", where, info.firmware, info.num_leds)
+        self.mark(StepState.DONE, f"{self.state.rig.name} on {where}")
+
+    def _connect_failed(self, exc: BaseException) -> None:
+        self.info_text.setPlainText(f"not connected: {exc}")
+        self.mark(StepState.ATTENTION, "the controller did not answer")
+
+    def _show_info(self, info, status) -> None:
+        shown = "none" if status.shown_slot is None else str(status.shown_slot)
+        self.info_text.setPlainText(
+            f"INFO   protocol {info.protocol_version}, firmware {info.firmware!r}, "
+            f"{info.num_leds} LEDs, {info.slots} pattern slots\n"
+            f"STATUS shown slot {shown}, {status.leds_on} LEDs on, "
+            f"uploaded slots {list(status.uploaded_slots) or 'none'}, errors {status.error_count}\n"
+            f"device {self.state.device_url}")
+
+    def disconnect_device(self) -> None:
+        self.state.disconnect_device()
+        self.info_text.setPlainText("not connected")
+        if self.state.rig is not None:
+            self.mark(StepState.ATTENTION, "not connected")
+
+    def _device_changed(self, client) -> None:
+        on = client is not None
+        for w in (self.disconnect_button, self.refresh_button, self.led_button, self.off_button):
+            w.setEnabled(on)
+        self.pattern_button.setEnabled(on and self.state.model is not None)
+        if on and self.state.virtual is not None:
+            self.watch.start()
+        else:
+            self.watch.stop()
+
+    def refresh_status(self) -> None:
+        client = self.state.client
+        if client is None:
+            return
+
+        def job(_token):
+            return client.info(), client.status()
+
+        self.ctx.run("status", job, on_return=lambda r: self._show_info(*r), context="Reading STATUS")
+
+    # -- tests -------------------------------------------------------------------------
+    def _device_job(self, name: str, fn, shown: np.ndarray | None) -> None:
+        client = self.state.client
+        if client is None:
+            return
+
+        def job(_token):
+            fn(client)
+            return client.status()
+
+        def done(status) -> None:
+            if shown is not None and self.state.virtual is None:
+                self.layout_view.set_values(shown)  # a real device: show what was commanded
+            self.refresh_status()
+
+        self.ctx.run(name, job, on_return=done, context=name)
+
+    def light_led(self) -> None:
+        i, v = self.led_spin.value(), self.value_spin.value()
+        shown = np.zeros(self.state.rig.num_leds)
+        shown[i] = v / 255
+        log.info("lighting LED %d at %d", i, v)
+        self._device_job("light LED", lambda c: c.set_leds([i], [v]), shown)
+
+    def all_off(self) -> None:
+        self._device_job("all off", lambda c: c.all_off(), np.zeros(self.state.rig.num_leds))
+
+    def show_pattern(self) -> None:
+        model = self.state.model
+        if model is None:
+            return
+        k = self.pattern_spin.value() - 1
+        values = model.patterns_uint8()[k]
+        log.info("showing pattern %d of %s", k + 1, Path(str(model.path)).name)
+
+        def fn(c) -> None:
+            c.upload_pattern(0, values)
+            c.show(0)
+
+        self._device_job("show pattern", fn, values / 255.0)
+
+    def _model_changed(self, model) -> None:
+        if model is not None:
+            self.pattern_spin.setRange(1, model.num_patterns)
+        self.pattern_button.setEnabled(model is not None and self.state.client is not None)
+
+    def _watch_leds(self) -> None:
+        virtual = self.state.virtual
+        if virtual is None or self.layout_view.rig is None:
+            return
+        state = virtual.controller.led_state()
+        if self.layout_view.values is None or not np.array_equal(state, self.layout_view.values):
+            self.layout_view.set_values(state)
+
+    def _hovered(self, index: int) -> None:
+        self.hover_label.setText(self.layout_view.describe(index) if index >= 0
+                                 else "hover an LED to see its index, board and value")
+
+    def shutdown(self) -> None:
+        self.watch.stop()

@@ -1,0 +1,190 @@
+"""``lumistage studio --self-test DIR``: the whole click-through on the virtual rig, with screenshots.
+
+Opens the window with fresh settings (DIR/settings.ini) and sessions under DIR/sessions, then
+presses the same buttons a technician would: connect to the virtual rig, load the shipped
+model mini-16 and upload it, preview and capture a small session, reconstruct, preview and
+compare with the ground truth, export. After each step it saves a screenshot of the panel
+(DIR/NN-step.png). A heartbeat timer measures the longest stall of the GUI thread all along.
+Prints one line per step, then READY and exits 0 when every step worked; otherwise prints
+what failed (a missing pipeline part is named) and exits 1.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from PySide6.QtCore import QElapsedTimer, QEventLoop, QTimer
+
+from app.studio.session_state import STEPS, Step, StepState
+
+
+class Heartbeat:
+    """A 10 ms timer on the GUI thread; the longest gap between ticks is the longest stall."""
+
+    def __init__(self, interval_ms: int = 10) -> None:
+        self.clock = QElapsedTimer()
+        self.timer = QTimer()
+        self.timer.setInterval(interval_ms)
+        self.timer.timeout.connect(self._tick)
+        self.last = 0
+        self.worst_ms = 0
+        self.interval = interval_ms
+
+    def start(self) -> None:
+        self.clock.start()
+        self.last = 0
+        self.worst_ms = 0
+        self.timer.start()
+
+    def _tick(self) -> None:
+        now = self.clock.elapsed()
+        self.worst_ms = max(self.worst_ms, now - self.last - self.interval)
+        self.last = now
+
+    def stop(self) -> int:
+        self.timer.stop()
+        return self.worst_ms
+
+
+def pump(ms: int) -> None:
+    loop = QEventLoop()
+    QTimer.singleShot(ms, loop.quit)
+    loop.exec()
+
+
+def wait_for(predicate: Callable[[], bool], timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        pump(50)
+    return predicate()
+
+
+class ClickThrough:
+    def __init__(self, window, out: Path) -> None:
+        self.w = window
+        self.out = out
+        self.results: list[tuple[str, bool, str]] = []
+        self.shot = 0
+
+    def screenshot(self, step: Step, suffix: str = "") -> Path:
+        self.w.show_step(step)
+        pump(300)
+        self.shot += 1
+        path = self.out / f"{self.shot:02d}-{step.value.lower()}{suffix}.png"
+        self.w.grab().save(str(path))
+        return path
+
+    def step(self, step: Step, name: str, action: Callable[[], None], timeout_s: float,
+             done: Callable[[], bool] | None = None) -> bool:
+        """Press a button, wait for the step to be done (or to need attention), report."""
+        self.w.show_step(step)
+        errors_before = len(self.w.sink.history)
+        t0 = time.monotonic()
+        action()
+        finished = done or (lambda: self.w.state.step_state(step) in (StepState.DONE, StepState.ATTENTION)
+                            and not self.w.pool.busy())
+        ok_wait = wait_for(lambda: finished() and not self.w.pool.busy(), timeout_s)
+        errors = self.w.sink.history[errors_before:]
+        state, note = self.w.state.steps[step]
+        ok = ok_wait and not errors
+        why = note
+        if errors:
+            why = errors[-1].message
+        elif not ok_wait:
+            why = f"did not finish within {timeout_s:.0f} s ({state.value}: {note})"
+        self.results.append((name, ok, f"{why} [{time.monotonic() - t0:.1f} s]"))
+        print(f"{'ok  ' if ok else 'FAIL'} {name}: {why} [{time.monotonic() - t0:.1f} s]", flush=True)
+        return ok
+
+
+def run_self_test(out_dir: str) -> int:
+    out = Path(out_dir).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    os.environ["LUMISTAGE_SETTINGS"] = str(out / "settings.ini")
+    os.environ.setdefault("LUMISTAGE_LOG_DIR", str(out / "logs"))
+    (out / "settings.ini").unlink(missing_ok=True)
+    import shutil
+
+    shutil.rmtree(out / "sessions", ignore_errors=True)
+
+    from app.studio.application import qt_app
+    from app.studio.main_window import MainWindow
+    from app.studio.settings import Settings
+
+    app = qt_app()
+    settings = Settings()
+    settings.set("sessions_root", str(out / "sessions"))
+    settings.set("rig", "mini")
+    settings.set("device_url", "virtual")
+    window = MainWindow(settings=settings, connect_virtual=True)
+    window.resize(1280, 960)
+    window.show()
+    heart = Heartbeat()
+    heart.start()
+    ct = ClickThrough(window, out)
+    p = window.panels
+    st = window.state
+    try:
+        ct.step(Step.RIG, "connect to the virtual rig", lambda: None, 30,
+                lambda: st.step_state(Step.RIG) == StepState.DONE)
+        ct.screenshot(Step.RIG)
+        ct.screenshot(Step.CALIBRATE)
+        if ct.step(Step.PATTERNS, "load the shipped model mini-16", lambda: p[Step.PATTERNS].load("mini-16"),
+                   60, lambda: st.model is not None):
+            ct.step(Step.PATTERNS, "upload and verify the patterns", p[Step.PATTERNS].upload_button.click, 60)
+        ct.screenshot(Step.PATTERNS)
+        cap = p[Step.CAPTURE]
+        cap.set_session_folder(out / "sessions" / "self-test")
+        cap.binning.setValue(4)
+        if st.model is not None:
+            ct.step(Step.CAPTURE, "preview one photograph", cap.preview_button.click, 120,
+                    lambda: cap.preview.image is not None)
+            ct.step(Step.CAPTURE, "capture a small session", cap.start_button.click, 300)
+        ct.screenshot(Step.CAPTURE)
+        rec = p[Step.RECONSTRUCT]
+        if st.session_folder is not None and st.step_state(Step.CAPTURE) == StepState.DONE:
+            ct.step(Step.RECONSTRUCT, "reconstruct the maps", rec.start_button.click, 600)
+        ct.screenshot(Step.RECONSTRUCT)
+        pre = p[Step.PREVIEW]
+        if st.maps_folder is not None:
+            pump(500)
+            ct.screenshot(Step.PREVIEW, "-relight")
+            pre.tabs.setCurrentIndex(1)
+            ct.screenshot(Step.PREVIEW, "-maps")
+            pre.tabs.setCurrentIndex(2)
+            if pre.truth is not None:
+                ct.step(Step.PREVIEW, "compare with the ground truth", pre.compare_button.click, 120,
+                        lambda: getattr(pre, "last_metrics", None) is not None)
+            ct.screenshot(Step.PREVIEW, "-compare")
+            pre.tabs.setCurrentIndex(0)
+        else:
+            ct.screenshot(Step.PREVIEW)
+        exp = p[Step.EXPORT]
+        if st.maps_folder is not None and exp.format_combo.count():
+            ct.step(Step.EXPORT, "export", exp.export_button.click, 120)
+        ct.screenshot(Step.EXPORT)
+    finally:
+        worst = heart.stop()
+        window.close()
+        app.processEvents()
+    print(f"longest GUI-thread stall: {worst} ms (heartbeat every {heart.interval} ms)")
+    missing = [name for name, ok, _ in ct.results if not ok]
+    expected = {"connect to the virtual rig", "load the shipped model mini-16", "upload and verify the patterns",
+                "preview one photograph", "capture a small session", "reconstruct the maps",
+                "compare with the ground truth", "export"}
+    skipped = sorted(expected - {name for name, _, _ in ct.results})
+    for name in skipped:
+        print(f"SKIP {name}: an earlier step did not finish", flush=True)
+    print(f"screenshots in {out}: {', '.join(sorted(p.name for p in out.glob('*.png')))}")
+    if missing or skipped:
+        print(f"NOT READY: {len(missing)} step(s) failed, {len(skipped)} skipped", flush=True)
+        return 1
+    print("READY", flush=True)
+    sys.stdout.flush()
+    return 0

@@ -1,0 +1,385 @@
+"""Capture sessions: a folder of HDR photographs, one per pattern (or per LED), and a manifest.
+
+Folder layout (format ``lumistage-session`` version 1, docs/session.md)::
+
+    manifest.json        everything below, with the SHA-256 of every file
+    rig.json             the rig the capture used (a copy: the session is self-contained)
+    patterns.json        format "lumistage-patterns": the uint8 patterns (kind "patterns")
+    olat_rig.json        the rig whose lumitexel an OLAT session samples (kind "olat")
+    images/NNNN.exr      float32 RGB radiance in lumitexel units (sum_l P_kl/255 m_l)
+    images/NNNN_flags.exr  per-channel flags: 1 saturated in every frame, 2 below noise floor
+    ground_truth/        the virtual sample's SVBRDF maps (virtual camera only)
+
+Every write is atomic (temporary file, then rename) and the manifest is rewritten after
+each image, so a crash loses at most the image in flight. ``verify`` re-hashes the files
+the manifest lists and forgets any that are missing or changed, so they are captured again.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.acquisition.fileio import (
+    atomic_write_json,
+    atomic_write_text,
+    field,
+    read_json,
+    sha256_file,
+    utc_now,
+)
+from pipeline.acquisition.geometry import PinholeCamera, pixel_positions
+from pipeline.errors import FileFormatError, LumistageError
+from pipeline.rig import Rig, SampleRegion, load_rig
+from pipeline.svbrdf import SvbrdfMaps, load_maps, save_maps
+
+SESSION_FORMAT = "lumistage-session"
+SESSION_VERSION = 1
+PATTERNS_FORMAT = "lumistage-patterns"
+PATTERNS_VERSION = 1
+MANIFEST = "manifest.json"
+LOCK = "capture.lock"
+KINDS = ("patterns", "olat")
+
+
+def write_patterns(path: Path, patterns: np.ndarray, rig: Rig) -> None:
+    doc = {"format": PATTERNS_FORMAT, "version": PATTERNS_VERSION,
+           "rig": {"name": rig.name, "hash": rig.hash},
+           "count": int(patterns.shape[0]), "num_leds": int(patterns.shape[1]),
+           "encoding": "PWM duty cycle, 0..255 = LED off..fully on; rows are patterns in capture order",
+           "values": patterns.astype(int).tolist()}
+    atomic_write_text(path, json.dumps(doc, separators=(",", ":")) + "\n")
+
+
+def read_patterns(path: Path, num_leds: int) -> np.ndarray:
+    doc = read_json(path, PATTERNS_FORMAT, PATTERNS_VERSION)
+    values = field(doc, path, "values", list)
+    try:
+        arr = np.asarray(values, dtype=np.int64)
+    except (TypeError, ValueError):
+        raise FileFormatError(path, "values", "must be a list of lists of integers") from None
+    if arr.ndim != 2 or arr.shape[1] != num_leds or arr.shape[0] == 0:
+        raise FileFormatError(path, "values", f"must be (#patterns, {num_leds}), got shape {arr.shape}")
+    if arr.min() < 0 or arr.max() > 255:
+        raise FileFormatError(path, "values", "must lie in 0..255")
+    return arr.astype(np.uint8)
+
+
+def olat_led_indices(capture_rig: Rig, olat_rig: Rig) -> np.ndarray:
+    """Indices into ``capture_rig`` of the LEDs of ``olat_rig`` (a subset, matched by position)."""
+    from scipy.spatial import cKDTree
+
+    dist, idx = cKDTree(capture_rig.positions).query(olat_rig.positions)
+    if np.any(dist > 1e-3):
+        raise LumistageError(f"rig {olat_rig.name!r} is not a subset of the LEDs of rig {capture_rig.name!r}")
+    return idx.astype(int)
+
+
+@dataclass(frozen=True)
+class ImageRecord:
+    index: int
+    file: str
+    sha256: str
+    flags_file: str
+    flags_sha256: str
+    timestamp_utc: str
+    exposures_s: list[float]
+    gain: float
+    saturated_pixels: int
+    dark_pixels: int
+
+
+class Session:
+    """A session folder with its validated manifest; the writer methods keep it consistent."""
+
+    def __init__(self, folder: Path, manifest: dict[str, Any]) -> None:
+        self.folder = folder
+        self.manifest = manifest
+
+    # ------------------------------------------------------------------ creation and opening
+
+    @classmethod
+    def create(cls, folder: str | Path, *, rig: Rig, kind: str, camera: dict[str, Any],
+               camera_model: PinholeCamera, patterns: np.ndarray | None = None, olat_rig: Rig | None = None,
+               olat_value: int = 255, model: dict[str, Any] | None = None,
+               ground_truth: SvbrdfMaps | None = None, calibration: str | Path | None = None) -> Session:
+        folder = Path(folder)
+        if (folder / MANIFEST).exists():
+            raise LumistageError(f"{folder}: already holds a session (use --resume to finish it)")
+        if kind not in KINDS:
+            raise LumistageError(f"session kind must be one of {KINDS}, got {kind!r}")
+        (folder / "images").mkdir(parents=True, exist_ok=True)
+        atomic_write_json(folder / "rig.json", rig.source)
+        doc: dict[str, Any] = {
+            "format": SESSION_FORMAT, "version": SESSION_VERSION, "kind": kind,
+            "created_utc": utc_now(), "updated_utc": utc_now(), "complete": False,
+            "rig": {"name": rig.name, "hash": rig.hash, "num_leds": rig.num_leds, "file": "rig.json"},
+            "model": model, "camera": camera, "camera_model": camera_model.to_json(),
+            "units": "lumitexel units: pixel under pattern k = sum_l (P_kl / 255) m_l, "
+                     "before colour calibration",
+            "exposure": None, "calibration": None, "ground_truth": None, "images": [],
+        }
+        if kind == "patterns":
+            if patterns is None:
+                raise LumistageError("a patterns session needs the patterns")
+            p = np.asarray(patterns)
+            if p.dtype != np.uint8 or p.ndim != 2 or p.shape[1] != rig.num_leds:
+                raise LumistageError(f"patterns must be uint8 (#, {rig.num_leds}), got {p.dtype} {p.shape}")
+            write_patterns(folder / "patterns.json", p, rig)
+            doc["patterns"] = {"file": "patterns.json", "sha256": sha256_file(folder / "patterns.json"),
+                               "count": int(p.shape[0])}
+            doc["num_images"] = int(p.shape[0])
+        else:
+            orig = olat_rig or rig
+            leds = olat_led_indices(rig, orig)
+            atomic_write_json(folder / "olat_rig.json", orig.source)
+            doc["olat"] = {"rig": {"name": orig.name, "hash": orig.hash, "file": "olat_rig.json"},
+                           "device_leds": leds.tolist(), "value": int(olat_value)}
+            doc["num_images"] = int(leds.size)
+        if ground_truth is not None:
+            save_maps(ground_truth, folder / "ground_truth")
+            doc["ground_truth"] = "ground_truth"
+        if calibration is not None:
+            cal = Path(calibration)
+            doc["calibration"] = {"path": str(cal.resolve()), "sha256": sha256_file(cal)}
+        atomic_write_json(folder / MANIFEST, doc)
+        return cls.open(folder)
+
+    @classmethod
+    def open(cls, folder: str | Path) -> Session:
+        folder = Path(folder)
+        path = folder / MANIFEST
+        if not path.exists():
+            raise LumistageError(f"{folder}: not a Lumistage session (no {MANIFEST})")
+        doc = read_json(path, SESSION_FORMAT, SESSION_VERSION)
+        kind = field(doc, path, "kind", str)
+        if kind not in KINDS:
+            raise FileFormatError(path, "kind", f"must be one of {KINDS}, got {kind!r}")
+        field(doc, path, "rig.name", str)
+        field(doc, path, "rig.hash", str)
+        n = field(doc, path, "num_images", int)
+        if n <= 0:
+            raise FileFormatError(path, "num_images", "must be positive")
+        field(doc, path, "camera", dict)
+        PinholeCamera.from_json(doc.get("camera_model"), str(path), "camera_model")
+        images = field(doc, path, "images", list)
+        for i, rec in enumerate(images):
+            where = f"images[{i}]"
+            for key, kind_ in (("index", int), ("file", str), ("sha256", str), ("flags_file", str),
+                               ("flags_sha256", str), ("exposures_s", list)):
+                if not isinstance(rec, dict) or not isinstance(rec.get(key), kind_):
+                    raise FileFormatError(path, f"{where}.{key}", f"must be {kind_.__name__}")
+            if not 0 <= rec["index"] < n:
+                raise FileFormatError(path, f"{where}.index", f"{rec['index']} is out of range 0..{n - 1}")
+        if kind == "patterns":
+            field(doc, path, "patterns.file", str)
+        else:
+            leds = field(doc, path, "olat.device_leds", list)
+            if len(leds) != n:
+                raise FileFormatError(path, "olat.device_leds", f"has {len(leds)} entries for {n} images")
+        return cls(folder, doc)
+
+    # ------------------------------------------------------------------ reading
+
+    @property
+    def kind(self) -> str:
+        return str(self.manifest["kind"])
+
+    @property
+    def num_images(self) -> int:
+        return int(self.manifest["num_images"])
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.manifest.get("complete")) and len(self.completed()) == self.num_images
+
+    def rig(self) -> Rig:
+        """The capture rig (from the session's copy), checked against the recorded hash."""
+        return self._load_rig(self.manifest["rig"])
+
+    def olat_rig(self) -> Rig:
+        """The rig whose lumitexel an OLAT session samples (image k = its LED k)."""
+        if self.kind != "olat":
+            raise LumistageError(f"{self.folder}: not an OLAT session")
+        return self._load_rig(self.manifest["olat"]["rig"])
+
+    def _load_rig(self, info: dict[str, Any]) -> Rig:
+        path = self.folder / str(info.get("file", "rig.json"))
+        rig = load_rig(path) if path.exists() else load_rig(info["name"])
+        if rig.hash != info["hash"]:
+            raise FileFormatError(self.folder / MANIFEST, "rig.hash", f"does not match {path}")
+        return rig
+
+    def patterns(self) -> np.ndarray:
+        """uint8 (#, c) of what the controller showed for each image."""
+        rig = self.rig()
+        if self.kind == "patterns":
+            info = self.manifest["patterns"]
+            path = self.folder / info["file"]
+            if info.get("sha256") and sha256_file(path) != info["sha256"]:
+                raise FileFormatError(self.folder / MANIFEST, "patterns.sha256", f"does not match {path}")
+            return read_patterns(path, rig.num_leds)
+        leds = self.manifest["olat"]["device_leds"]
+        p = np.zeros((len(leds), rig.num_leds), np.uint8)
+        p[np.arange(len(leds)), leds] = self.manifest["olat"]["value"]
+        return p
+
+    def camera_model(self) -> PinholeCamera:
+        return PinholeCamera.from_json(self.manifest["camera_model"], str(self.folder / MANIFEST),
+                                       "camera_model")
+
+    def image_size(self) -> tuple[int, int]:
+        cam = self.manifest["camera"]
+        return int(cam["width"]), int(cam["height"])
+
+    def pixel_positions(self) -> tuple[np.ndarray, np.ndarray]:
+        """(positions (H, W, 3) mm on z = 0, valid (H, W)) of the session's pixels."""
+        w, h = self.image_size()
+        r = self.rig().sample_region
+        return pixel_positions(self.camera_model(), w, h, SampleRegion(r.center, r.size))
+
+    def records(self) -> dict[int, ImageRecord]:
+        out = {}
+        for rec in self.manifest["images"]:
+            out[rec["index"]] = ImageRecord(**{k: rec[k] for k in ImageRecord.__dataclass_fields__})
+        return out
+
+    def completed(self) -> list[int]:
+        return sorted(self.records())
+
+    def missing(self) -> list[int]:
+        done = set(self.completed())
+        return [i for i in range(self.num_images) if i not in done]
+
+    def image(self, index: int) -> np.ndarray:
+        from pipeline.exr import read_exr
+
+        rec = self.records().get(index)
+        if rec is None:
+            raise LumistageError(f"{self.folder}: image {index} has not been captured")
+        return read_exr(self.folder / rec.file)
+
+    def flags(self, index: int) -> np.ndarray:
+        from pipeline.exr import read_exr
+
+        rec = self.records()[index]
+        return read_exr(self.folder / rec.flags_file).astype(np.uint8)
+
+    def image_stack(self) -> np.ndarray:
+        """(#images, H, W, 3) float32; the session must be complete."""
+        if self.missing():
+            raise LumistageError(f"{self.folder}: session is incomplete ({len(self.missing())} images "
+                                 "missing); finish it with lumistage capture --resume")
+        return np.stack([self.image(i) for i in range(self.num_images)])
+
+    def ground_truth_maps(self) -> SvbrdfMaps | None:
+        gt = self.manifest.get("ground_truth")
+        return None if not gt else load_maps(self.folder / gt)
+
+    def calibration(self) -> Any:
+        """The calibration the capture recorded (``pipeline.calibration.Calibration``), or None."""
+        info = self.manifest.get("calibration")
+        if not info:
+            return None
+        from pipeline.calibration.model import Calibration
+
+        return Calibration.load(info["path"])
+
+    # ------------------------------------------------------------------ writing
+
+    def _save(self) -> None:
+        self.manifest["updated_utc"] = utc_now()
+        atomic_write_json(self.folder / MANIFEST, self.manifest)
+
+    def set_exposure(self, settings: dict[str, Any]) -> None:
+        self.manifest["exposure"] = settings
+        self._save()
+
+    def record_image(self, index: int, radiance: np.ndarray, flags: np.ndarray, exposures_s: list[float],
+                     gain: float, saturated_pixels: int, dark_pixels: int) -> ImageRecord:
+        """Write image ``index`` (EXR, then flags, then the manifest; each atomic)."""
+        from pipeline.exr import write_exr
+
+        if not 0 <= index < self.num_images:
+            raise LumistageError(f"image index {index} is out of range for {self.num_images} images")
+        w, h = self.image_size()
+        if radiance.shape != (h, w, 3):
+            raise LumistageError(f"image {index} has shape {radiance.shape}, session expects {(h, w, 3)}")
+        name = f"images/{index:04d}.exr"
+        flags_name = f"images/{index:04d}_flags.exr"
+        write_exr(self.folder / name, radiance.astype(np.float32), {"lumistage_units": "lumitexel"})
+        write_exr(self.folder / flags_name, flags.astype(np.float32))
+        rec = ImageRecord(index, name, sha256_file(self.folder / name), flags_name,
+                          sha256_file(self.folder / flags_name), utc_now(), [float(t) for t in exposures_s],
+                          float(gain), int(saturated_pixels), int(dark_pixels))
+        images = [r for r in self.manifest["images"] if r["index"] != index]
+        images.append(vars(rec).copy())
+        images.sort(key=lambda r: r["index"])
+        self.manifest["images"] = images
+        self._save()
+        return rec
+
+    def mark_complete(self) -> None:
+        self.manifest["complete"] = not self.missing()
+        self._save()
+
+    def verify(self, repair: bool = True) -> list[str]:
+        """Re-hash every recorded file; problems are returned and (with ``repair``) forgotten."""
+        problems = []
+        keep = []
+        for rec in self.manifest["images"]:
+            bad = None
+            for key, hkey in (("file", "sha256"), ("flags_file", "flags_sha256")):
+                p = self.folder / rec[key]
+                if not p.exists():
+                    bad = f"image {rec['index']}: {rec[key]} is missing"
+                elif sha256_file(p) != rec[hkey]:
+                    bad = f"image {rec['index']}: {rec[key]} does not match its SHA-256"
+                if bad:
+                    break
+            if bad:
+                problems.append(bad)
+            else:
+                keep.append(rec)
+        for tmp in (self.folder / "images").glob(".*.tmp"):
+            tmp.unlink(missing_ok=True)
+        if problems and repair:
+            self.manifest["images"] = keep
+            self.manifest["complete"] = False
+            self._save()
+        return problems
+
+    # ------------------------------------------------------------------ single writer
+
+    def acquire_lock(self) -> None:
+        """Refuse a second capture into the same folder; a dead owner's lock is taken over."""
+        path = self.folder / LOCK
+        if path.exists():
+            try:
+                pid = int(path.read_text().strip() or "0")
+            except (OSError, ValueError):
+                pid = 0
+            if pid and pid != os.getpid() and _pid_alive(pid):
+                raise LumistageError(f"{self.folder}: capture process {pid} is still writing this session")
+        atomic_write_text(path, f"{os.getpid()}\n")
+
+    def release_lock(self) -> None:
+        (self.folder / LOCK).unlink(missing_ok=True)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:  # a zombie (killed, not yet reaped) is not alive
+        return "Z" not in Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+    except OSError:
+        return True

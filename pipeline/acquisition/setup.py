@@ -1,0 +1,105 @@
+"""Turning user choices (device URL, camera spec, model) into a connected capture, for CLI and studio.
+
+``--device virtual`` starts a virtual LED controller in-process; any other value is a
+pyserial URL. ``--camera virtual[:SAMPLE]`` photographs a built-in sample (or a maps
+folder) under the LEDs; ``opencv:INDEX`` opens a UVC camera. A virtual camera on a virtual
+device reads the device's own LED state; on a remote device it reads what the host told
+the device to show (``TrackedController``).
+"""
+
+from __future__ import annotations
+
+from contextlib import ExitStack
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pipeline.acquisition.camera import Camera
+from pipeline.errors import LumistageError
+from pipeline.rig import Rig
+from pipeline.svbrdf import SvbrdfMaps
+
+
+@dataclass
+class CameraSpec:
+    kind: str  # "virtual" | "opencv"
+    sample: str = "brushed-metal"
+    index: int | str = 0
+
+    @classmethod
+    def parse(cls, text: str) -> CameraSpec:
+        kind, _, arg = text.partition(":")
+        if kind == "virtual":
+            return cls("virtual", sample=arg or "brushed-metal")
+        if kind == "opencv":
+            try:
+                index: int | str = int(arg or "0")
+            except ValueError:
+                index = arg
+            return cls("opencv", index=index)
+        raise LumistageError(f"--camera {text!r}: expected virtual[:SAMPLE] or opencv:INDEX")
+
+
+@dataclass
+class CaptureRig:
+    """An open controller and camera; ``close()`` releases both (and a virtual device)."""
+
+    controller: Any
+    camera: Camera
+    sample: SvbrdfMaps | None
+    stack: ExitStack
+
+    def close(self) -> None:
+        self.stack.close()
+
+
+def open_capture_rig(rig: Rig, device: str, camera: CameraSpec, *, binning: int = 1, seed: int = 0,
+                     gain: float = 1.0, sample_resolution: int = 256, sample_maps: SvbrdfMaps | None = None,
+                     realtime: bool = False, timeout: float = 1.0, **camera_options: Any) -> CaptureRig:
+    from pipeline.device import LedControllerClient, start_virtual_controller
+
+    stack = ExitStack()
+    try:
+        led_state = None
+        if device == "virtual":
+            handle = start_virtual_controller(rig)
+            stack.callback(handle.stop)
+            led_state = handle.controller.led_state
+            client: Any = LedControllerClient.open(handle.url, timeout=timeout)
+        else:
+            client = LedControllerClient.open(device, timeout=timeout)
+        stack.callback(client.close)
+        info = client.info()
+        if info.num_leds != rig.num_leds:
+            raise LumistageError(f"the LED controller at {device} drives {info.num_leds} LEDs but rig "
+                                 f"{rig.name!r} has {rig.num_leds}")
+        sample = None
+        if camera.kind == "virtual":
+            from pipeline.acquisition.samples import load_sample
+            from pipeline.acquisition.virtual_camera import TrackedController, VirtualCamera
+
+            if led_state is None:
+                client = TrackedController(client, rig.num_leds)
+                led_state = client.led_state
+            sample = sample_maps if sample_maps is not None else load_sample(camera.sample, sample_resolution)
+            cam: Camera = VirtualCamera(rig, sample, led_state, seed=seed, binning=binning, gain=gain,
+                                        realtime=realtime, **camera_options)
+        else:
+            from pipeline.acquisition.opencv_camera import OpenCvCamera
+
+            cam = OpenCvCamera(camera.index)
+        stack.callback(cam.close)
+        return CaptureRig(client, cam, sample, stack)
+    except BaseException:
+        stack.close()
+        raise
+
+
+def model_patterns(model_name: str, rig: Rig) -> tuple[Any, dict[str, Any]]:
+    """uint8 patterns (#, c) of a model and what the manifest records about it."""
+    from pipeline.ldae.modelio import load_model
+
+    model = load_model(model_name, rig)
+    info = {"name": Path(str(model.path)).name, "path": str(model.path), "sha256": model.sha256,
+            "num_patterns": model.num_patterns}
+    return model.patterns_uint8(), info

@@ -1,0 +1,212 @@
+"""The virtual camera: photographs a synthetic SVBRDF sample under the LEDs currently shown.
+
+Eq. 3 is linear in the LED intensities, so each pixel's lumitexel bases (diffuse and
+specular per unit albedo, ``pipeline.lumitexel.lumitexel_terms``) are computed once; an
+image under any LED state I is then ``rho_d,ch (Md I) + rho_s,ch (Ms I)`` per channel.
+Each pixel shows the sample texel its centre ray hits (nearest texel); rays that miss the
+sample's extent see black. The sensor model: electrons = radiance x exposure x
+``electrons_per_unit_s`` (Poisson shot noise), plus Gaussian read noise, times the
+gain-dependent conversion factor, rounded and clipped to 12 bits.
+
+For calibration tests the camera may carry a colour crosstalk matrix and a response scale
+that the pipeline does not know (``true_color_matrix``, ``true_response``): the nominal
+``counts_per_unit_s`` it reports stays that of an ideal camera.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline.acquisition.camera import FULL_SCALE
+from pipeline.acquisition.geometry import PinholeCamera
+from pipeline.errors import DeviceError, LumistageError
+from pipeline.rig import Rig
+from pipeline.svbrdf import SvbrdfMaps
+
+BASIS_BUDGET_BYTES = 1 << 31
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Sensor constants of the virtual camera; ``enabled=False`` gives noiseless images."""
+
+    full_well_e: float = 10000.0  # electrons at full scale for gain 1
+    read_noise_e: float = 3.0
+    electrons_per_unit_s: float = 1.0e5  # per lumitexel unit per second of exposure
+    enabled: bool = True
+
+
+def _texel_lookup(maps: SvbrdfMaps, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row and column of the texel under each point (N, 2), and whether it is on the map."""
+    h, w = maps.shape
+    x0, y0, x1, y1 = maps.extent_mm
+    col = np.floor((xy[:, 0] - x0) / (x1 - x0) * w).astype(int)
+    row = np.floor((y1 - xy[:, 1]) / (y1 - y0) * h).astype(int)
+    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    return np.clip(row, 0, h - 1), np.clip(col, 0, w - 1), inside
+
+
+class VirtualCamera:
+    """Renders ``sample`` seen by the rig camera under ``led_state()`` (c,) in [0, 1]."""
+
+    kind = "virtual"
+
+    def __init__(self, rig: Rig, sample: SvbrdfMaps, led_state: Callable[[], np.ndarray], *,
+                 noise: SensorNoise | None = None, seed: int = 0, binning: int = 1, gain: float = 1.0,
+                 camera_model: PinholeCamera | None = None, true_color_matrix: np.ndarray | None = None,
+                 true_response: float = 1.0, timeout_after: int | None = None,
+                 realtime: bool = False) -> None:
+        import torch
+
+        from pipeline.lumitexel import RigTensors, lumitexel_terms
+
+        if binning < 1:
+            raise LumistageError(f"camera binning must be >= 1, got {binning}")
+        model = camera_model or PinholeCamera.from_rig(rig.camera)
+        self.width = max(1, model.width // binning)
+        self.height = max(1, model.height // binning)
+        self.model = model.resized(self.width, self.height)
+        self.rig = rig
+        self.sample = sample
+        self.led_state = led_state
+        self.noise = noise or SensorNoise()
+        self.gain = float(gain)
+        self.binning = binning
+        self.seed = seed
+        self.min_exposure_s = 1e-6
+        self.max_exposure_s = 30.0
+        self._rng = np.random.default_rng(seed)
+        self._mix = np.eye(3) if true_color_matrix is None else np.asarray(true_color_matrix, float)
+        self._true_response = float(true_response)
+        self._timeout_after = timeout_after
+        self._frames = 0
+        self.realtime = realtime
+        hits, front = self.model.intersect_plane(np.zeros(3), np.array([0.0, 0.0, 1.0]))
+        flat = hits.reshape(-1, 3)
+        row, col, inside = _texel_lookup(sample, flat[:, :2])
+        inside &= front.reshape(-1)
+        self.pixels = np.flatnonzero(inside)
+        n, c = self.pixels.size, rig.num_leds
+        if 2 * n * c * 4 > BASIS_BUDGET_BYTES:
+            raise LumistageError(f"virtual camera: {n} sample pixels x {c} LEDs do not fit in memory; "
+                                 "use a larger binning")
+        r, k = row[self.pixels], col[self.pixels]
+        self._rho_d = sample.rho_d[r, k].astype(np.float32)  # (n, 3)
+        self._rho_s = sample.rho_s[r, k].astype(np.float32)
+        rig_t = RigTensors.from_rig(rig, "cpu", torch.float32)
+        pos = np.zeros((n, 3))
+        pos[:, :2] = flat[self.pixels, :2]
+        t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
+        self._md = np.empty((n, c), np.float32)
+        self._ms = np.empty((n, c), np.float32)
+        step = max(1, (1 << 21) // c)
+        with torch.no_grad():
+            for s in range(0, n, step):
+                sl = slice(s, s + step)
+                md, ms = lumitexel_terms(rig_t, t(pos[sl]), t(sample.normal[r[sl], k[sl]]),
+                                         t(sample.tangent[r[sl], k[sl]]), t(sample.alpha_x[r[sl], k[sl]]),
+                                         t(sample.alpha_y[r[sl], k[sl]]))
+                self._md[sl] = md.numpy()
+                self._ms[sl] = ms.numpy()
+
+    @property
+    def counts_per_unit_s(self) -> float:
+        return self.noise.electrons_per_unit_s * FULL_SCALE / self.noise.full_well_e * self.gain
+
+    def radiance(self, led_state: np.ndarray | None = None) -> np.ndarray:
+        """Noise-free (H, W, 3) lumitexel-unit radiance under an LED state (the current one by default)."""
+        state = np.asarray(self.led_state() if led_state is None else led_state, dtype=np.float32)
+        if state.shape != (self.rig.num_leds,):
+            raise DeviceError(f"virtual camera: LED state has shape {state.shape}, "
+                              f"expected ({self.rig.num_leds},)")
+        lit = np.flatnonzero(state)
+        if lit.size * 4 < state.size:  # one-light-at-a-time and sparse patterns: only lit columns
+            d = self._md[:, lit] @ state[lit]
+            s = self._ms[:, lit] @ state[lit]
+        else:
+            d = self._md @ state
+            s = self._ms @ state
+        rgb = self._rho_d * d[:, None] + self._rho_s * s[:, None]
+        img = np.zeros((self.height * self.width, 3), np.float32)
+        img[self.pixels] = rgb
+        return img.reshape(self.height, self.width, 3)
+
+    def capture(self, exposure_s: float) -> np.ndarray:
+        if not self.min_exposure_s <= exposure_s <= self.max_exposure_s:
+            raise LumistageError(f"exposure {exposure_s:g} s is outside the camera's range "
+                                 f"[{self.min_exposure_s:g}, {self.max_exposure_s:g}] s")
+        self._frames += 1
+        if self._timeout_after is not None and self._frames > self._timeout_after:
+            raise DeviceError("virtual camera: timed out waiting for a frame (injected fault)")
+        if self.realtime:  # take as long as a real exposure would
+            time.sleep(exposure_s)
+        radiance = self.radiance() @ self._mix.T.astype(np.float32) * self._true_response
+        electrons = np.maximum(radiance, 0) * (exposure_s * self.noise.electrons_per_unit_s)
+        if self.noise.enabled:
+            electrons = self._rng.poisson(np.minimum(electrons, 1e9)).astype(np.float64)
+            electrons += self._rng.normal(0.0, self.noise.read_noise_e, electrons.shape)
+        counts = electrons * (FULL_SCALE / self.noise.full_well_e * self.gain)
+        if self.noise.enabled:
+            counts = np.round(counts)
+        return np.clip(counts, 0, FULL_SCALE).astype(np.float32)
+
+    def describe(self) -> dict[str, Any]:
+        return {"kind": self.kind, "width": self.width, "height": self.height, "binning": self.binning,
+                "gain": self.gain, "counts_per_unit_s": self.counts_per_unit_s, "seed": self.seed,
+                "noise": vars(self.noise), "sample": self.sample.metadata.get("sample", "")}
+
+    def close(self) -> None:
+        self._md = self._ms = np.empty((0, 0), np.float32)
+
+
+class TrackedController:
+    """Wraps an LED controller client and remembers what it was told to show.
+
+    A virtual camera photographing a controller in another process (``lumistage
+    virtual-rig serve``) cannot read that device's LEDs; it reads ``led_state`` here,
+    which follows every upload, show, set_leds and all_off that succeeded.
+    """
+
+    def __init__(self, client: Any, num_leds: int) -> None:
+        self.client = client
+        self._slots: dict[int, np.ndarray] = {}
+        self._state = np.zeros(num_leds, np.float64)
+
+    def led_state(self) -> np.ndarray:
+        return self._state.copy()
+
+    def info(self) -> Any:
+        return self.client.info()
+
+    def status(self) -> Any:
+        return self.client.status()
+
+    def upload_pattern(self, slot: int, values: np.ndarray) -> None:
+        self.client.upload_pattern(slot, values)
+        self._slots[slot] = np.asarray(values, np.float64) / 255.0
+
+    def upload_and_verify(self, patterns: np.ndarray, progress: Any = None) -> None:
+        self.client.upload_and_verify(patterns, progress)
+        for k, p in enumerate(np.asarray(patterns)):
+            self._slots[k] = p.astype(np.float64) / 255.0
+
+    def show(self, slot: int) -> None:
+        self.client.show(slot)
+        self._state = self._slots.get(slot, np.zeros_like(self._state)).copy()
+
+    def set_leds(self, indices: Any, values: Any) -> None:
+        self.client.set_leds(indices, values)
+        self._state = np.zeros_like(self._state)
+        self._state[np.asarray(indices, int)] = np.asarray(values, np.float64) / 255.0
+
+    def all_off(self) -> None:
+        self.client.all_off()
+        self._state = np.zeros_like(self._state)
+
+    def close(self) -> None:
+        self.client.close()

@@ -1,0 +1,173 @@
+"""MaterialX 1.39 export: a standard_surface material whose inputs read float OpenEXR textures.
+
+    base = 1, base_color          ρd (linear EXR, colorspace lin_rec709)
+    specular = 1, specular_color  ρs (linear EXR; standard_surface's tint scales the whole lobe)
+    specular_roughness            (αmax αmin)^(1/4)     (mx_roughness_anisotropy's inverse)
+    specular_anisotropy           1 - αmin / αmax       (MaterialX clamps it to 0.98)
+    specular_rotation             -(azimuth of the larger α) / 360° (MaterialX turns clockwise),
+                                  nearest-texel filtered
+    specular_IOR = 1.5            F0 = 0.04, as Lumistage's Schlick F0
+    normal                        normalmap node of an (n + 1) / 2 EXR, OpenGL (+Y) convention
+
+The textures are written beside the .mtlx as ``<stem>_<map>.exr`` and referenced by file
+name, so the folder moves as a whole. Apply the material to geometry whose u runs along the
+sample's +x and v along +y with the tangent dP/du (MaterialX puts the UV origin at the image's
+bottom-left, which is the sample's front-left corner).
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import FileFormatError, LumistageError
+from pipeline.export.conventions import (
+    axis_from_angle,
+    major_axis,
+    mtlx_alphas,
+    mtlx_axis_angle,
+    mtlx_rotation,
+    mtlx_roughness_anisotropy,
+)
+from pipeline.export.images import write_bytes_atomic
+from pipeline.exr import read_exr, write_exr
+from pipeline.svbrdf import SvbrdfMaps
+
+MTLX_VERSION = "1.39"
+IOR = 1.5
+# input of standard_surface -> (texture name, MaterialX type, colorspace or None, filter)
+_IMAGE_INPUTS = {
+    "base_color": ("base_color", "color3", "lin_rec709", "linear"),
+    "specular_color": ("specular_color", "color3", "lin_rec709", "linear"),
+    "specular_roughness": ("roughness", "float", None, "linear"),
+    "specular_anisotropy": ("anisotropy", "float", None, "linear"),
+    "specular_rotation": ("rotation", "float", None, "closest"),
+}
+
+
+def mtlx_textures(maps: SvbrdfMaps) -> dict[str, np.ndarray]:
+    """The EXR images the document references, linear float."""
+    axis, a_major, a_minor = major_axis(maps.normal, maps.tangent, maps.alpha_x, maps.alpha_y)
+    rough, aniso = mtlx_roughness_anisotropy(a_major, a_minor)
+    return {"base_color": maps.rho_d, "specular_color": maps.rho_s, "roughness": rough,
+            "anisotropy": aniso, "rotation": mtlx_rotation(axis),
+            "normal": (np.asarray(maps.normal, dtype=np.float64) + 1) / 2}
+
+
+def _safe_name(text: str) -> str:
+    out = "".join(ch if ch.isalnum() or ch == "_" else "_" for ch in text)
+    return out if out and not out[0].isdigit() else f"m_{out}"
+
+
+def build_mtlx(name: str, files: dict[str, str]) -> ET.Element:
+    """The <materialx> element: image nodes, a normalmap, standard_surface, surfacematerial."""
+    ident = _safe_name(name)
+    root = ET.Element("materialx", {"version": MTLX_VERSION, "colorspace": "lin_rec709"})
+    root.append(ET.Comment(" Lumistage SVBRDF export: mapping and limits in docs/export.md "))
+
+    def image(node: str, texture: str, mtype: str, colorspace: str | None, filt: str) -> None:
+        el = ET.SubElement(root, "image", {"name": node, "type": mtype})
+        attrs = {"name": "file", "type": "filename", "value": files[texture]}
+        if colorspace:
+            attrs["colorspace"] = colorspace
+        ET.SubElement(el, "input", attrs)
+        ET.SubElement(el, "input", {"name": "uaddressmode", "type": "string", "value": "clamp"})
+        ET.SubElement(el, "input", {"name": "vaddressmode", "type": "string", "value": "clamp"})
+        ET.SubElement(el, "input", {"name": "filtertype", "type": "string", "value": filt})
+
+    for inp, (texture, mtype, cs, filt) in _IMAGE_INPUTS.items():
+        image(f"{ident}_{inp}", texture, mtype, cs, filt)
+    image(f"{ident}_normal_texture", "normal", "vector3", None, "linear")
+    nm = ET.SubElement(root, "normalmap", {"name": f"{ident}_normalmap", "type": "vector3"})
+    ET.SubElement(nm, "input", {"name": "in", "type": "vector3", "nodename": f"{ident}_normal_texture"})
+
+    shader = ET.SubElement(root, "standard_surface", {"name": f"SR_{ident}", "type": "surfaceshader"})
+
+    def value(inp: str, mtype: str, v: str) -> None:
+        ET.SubElement(shader, "input", {"name": inp, "type": mtype, "value": v})
+
+    value("base", "float", "1")
+    value("diffuse_roughness", "float", "0")
+    value("metalness", "float", "0")
+    value("specular", "float", "1")
+    value("specular_IOR", "float", f"{IOR:g}")
+    for inp, (_, mtype, _cs, _f) in _IMAGE_INPUTS.items():
+        ET.SubElement(shader, "input", {"name": inp, "type": mtype, "nodename": f"{ident}_{inp}"})
+    ET.SubElement(shader, "input", {"name": "normal", "type": "vector3", "nodename": f"{ident}_normalmap"})
+    mat = ET.SubElement(root, "surfacematerial", {"name": f"M_{ident}", "type": "material"})
+    ET.SubElement(mat, "input", {"name": "surfaceshader", "type": "surfaceshader",
+                                 "nodename": f"SR_{ident}"})
+    return root
+
+
+def export_mtlx(maps: SvbrdfMaps, path: str | Path) -> Path:
+    """Write ``path`` (.mtlx) and its EXR textures beside it; the document is written last."""
+    path = Path(path)
+    if path.suffix.lower() != ".mtlx":
+        raise LumistageError(f"{path}: a MaterialX export must end in .mtlx")
+    maps.validate()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    files = {}
+    for texture, arr in mtlx_textures(maps).items():
+        fname = f"{path.stem}_{texture}.exr"
+        write_exr(path.with_name(fname), arr)
+        files[texture] = fname
+    root = build_mtlx(path.stem, files)
+    ET.indent(root)
+    text = '<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+    write_bytes_atomic(path, text.encode("utf-8"))
+    return path
+
+
+def load_mtlx_maps(path: str | Path, extent_mm: tuple[float, float, float, float]) -> SvbrdfMaps:
+    """Invert the export (MaterialX's own formulas) for a document written by :func:`export_mtlx`.
+
+    A material has no size, so the caller gives the extent (the source maps' extent_mm).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise LumistageError(f"{path}: MaterialX document not found")
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise FileFormatError(path, "XML", str(exc)) from None
+    nodes = {el.get("name"): el for el in root}
+    shader = root.find("standard_surface")
+    if root.tag != "materialx" or shader is None:
+        raise FileFormatError(path, "standard_surface", "no standard_surface shader in the document")
+    inputs = {el.get("name"): el for el in shader.findall("input")}
+
+    def constant(name: str, default: float) -> float:
+        el = inputs.get(name)
+        return default if el is None or el.get("value") is None else float(el.get("value", default))
+
+    def texture(name: str) -> np.ndarray:
+        el = inputs.get(name)
+        node = nodes.get(el.get("nodename")) if el is not None else None
+        if node is not None and node.tag == "normalmap":
+            src = node.find("input[@name='in']")
+            node = nodes.get(src.get("nodename")) if src is not None else None
+        file_el = node.find("input[@name='file']") if node is not None else None
+        if file_el is None or not file_el.get("value"):
+            raise FileFormatError(path, f"standard_surface.{name}", "is not connected to an image file")
+        fname = file_el.get("value", "")
+        if Path(fname).name != fname:
+            raise FileFormatError(path, f"{name}.file", "must be a file name beside the .mtlx")
+        return read_exr(path.with_name(fname)).astype(np.float64)
+
+    if constant("metalness", 0.0) != 0.0:
+        raise FileFormatError(path, "metalness", "a metallic material is not Lumistage's BRDF")
+    rho_d = texture("base_color") * constant("base", 1.0)
+    rho_s = texture("specular_color") * constant("specular", 1.0)
+    n = texture("normal") * 2 - 1
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    a_t, a_b = mtlx_alphas(texture("specular_roughness"), texture("specular_anisotropy"))
+    phi = mtlx_axis_angle(texture("specular_rotation"))
+    maps = SvbrdfMaps(normal=n.astype(np.float32), tangent=axis_from_angle(phi, n).astype(np.float32),
+                      alpha_x=a_t.astype(np.float32), alpha_y=a_b.astype(np.float32),
+                      rho_d=rho_d.astype(np.float32), rho_s=rho_s.astype(np.float32),
+                      extent_mm=extent_mm)
+    maps.validate(str(path))
+    return maps

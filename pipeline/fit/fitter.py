@@ -1,0 +1,279 @@
+"""fit_lumitexels: anisotropic GGX and a local frame for every lumitexel (Sec. 7 of the paper).
+
+Grey channel first (mean of R, G, B for colour input): robust start, then batched
+Levenberg–Marquardt over the frame, αx, αy, ρd, ρs. Then, with frame and roughness fixed,
+ρd and ρs per colour channel by NNLS. Points go through in chunks of bounded size, each
+chunk entirely on ``device``; ``progress(done, total)`` is called after every chunk and
+``cancel()`` is polled between LM iterations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+
+from pipeline.errors import CancelledError, LumistageError
+from pipeline.fit.flags import FitFlags
+from pipeline.fit.lm import LmSettings, LmState, levenberg_marquardt
+from pipeline.fit.model import PointGeometry, Terms, evaluate, point_geometry
+from pipeline.fit.nnls import gram, nnls2
+from pipeline.fit.start import frame_from, ranked_starts
+from pipeline.lumitexel import RigTensors
+from pipeline.rig import Rig
+
+DEFAULT_ALPHA = 0.1  # roughness reported where it is undetermined (dark, no specular lobe)
+CHUNK_ELEMENTS = 1 << 19  # points x LEDs per chunk: ~100 MB of temporaries on the CPU
+DARK_RATIO = 1e-3  # darker than a flat ρd = 0.001 diffuse point at the same place: DARK
+NO_SPECULAR_SHARE = 1e-3
+GRAZING_COS = 0.1
+RETRY_RESIDUAL = 0.02  # relative grey residual above which other starts are tried ...
+RETRY_FACTOR = 3.0  # ... when it is also this many times the chunk's median
+
+
+@dataclass
+class FitResult:
+    """Per-point fit (numpy). Canonical: αx >= αy, tangent along αx, modulo π with t·x̂ >= 0."""
+
+    normal: np.ndarray  # (N, 3) world, unit, z > 0
+    tangent: np.ndarray  # (N, 3) world, unit, ⟂ normal
+    alpha_x: np.ndarray  # (N,)
+    alpha_y: np.ndarray  # (N,)
+    rho_d: np.ndarray  # (N, 3) linear RGB (grey input: three equal channels)
+    rho_s: np.ndarray  # (N, 3)
+    residual: np.ndarray  # (N,) ||model - target|| / ||target|| over the used entries (all channels)
+    flags: np.ndarray  # (N,) uint32, FitFlags bits
+    iterations: np.ndarray  # (N,) LM iterations spent
+
+    def __len__(self) -> int:
+        return int(self.normal.shape[0])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def take(self, idx: np.ndarray | slice) -> FitResult:
+        return FitResult(**{k: v[idx] for k, v in self.arrays().items()})
+
+    @staticmethod
+    def concatenate(parts: list[FitResult]) -> FitResult:
+        return FitResult(**{f.name: np.concatenate([getattr(p, f.name) for p in parts])
+                            for f in fields(FitResult)})
+
+
+def _as_tensor(x: np.ndarray | torch.Tensor, name: str) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x.detach()
+    try:
+        return torch.as_tensor(np.asarray(x, dtype=np.float32))
+    except (TypeError, ValueError) as exc:
+        raise LumistageError(f"{name}: not a numeric array ({exc})") from None
+
+
+def check_inputs(rig: Rig, lumitexels: torch.Tensor, positions: torch.Tensor) -> None:
+    """Shapes and the rig's LED count; NaN in lumitexels is flagged later, not fatal."""
+    if lumitexels.ndim not in (2, 3) or (lumitexels.ndim == 3 and lumitexels.shape[1] != 3):
+        raise LumistageError(f"lumitexels: shape {tuple(lumitexels.shape)} must be (N, c) grey "
+                             "or (N, 3, c) RGB")
+    c = int(lumitexels.shape[-1])
+    if c != rig.num_leds:
+        raise LumistageError(f"lumitexels: {c} entries per lumitexel, but rig {rig.name!r} has "
+                             f"{rig.num_leds} LEDs")
+    if positions.ndim != 2 or positions.shape[1] != 3:
+        raise LumistageError(f"positions: shape {tuple(positions.shape)} must be (N, 3) mm")
+    if positions.shape[0] != lumitexels.shape[0]:
+        raise LumistageError(f"positions: {positions.shape[0]} points, but lumitexels has "
+                             f"{lumitexels.shape[0]}")
+    if not bool(torch.isfinite(positions).all()):
+        raise LumistageError("positions: contains NaN or infinite values")
+
+
+def _entry_weights(rgb: torch.Tensor, saturation: float | None) -> tuple[torch.Tensor, torch.Tensor,
+                                                                          torch.Tensor]:
+    """Weights (n, c) in {0, 1} and the saturated / invalid point masks."""
+    finite = torch.isfinite(rgb).all(dim=1)  # (n, c)
+    clean = torch.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0)
+    peak = clean.amax(dim=1)  # (n, c): brightest channel
+    if saturation is not None:
+        clipped = peak >= saturation
+    else:
+        # a plateau of >= 3 entries exactly at the maximum is a clipped highlight
+        top = peak.amax(dim=-1, keepdim=True)
+        at_top = (peak == top) & (top > 0)
+        clipped = at_top & (at_top.sum(dim=-1, keepdim=True) >= 3)
+    weight = (finite & ~clipped).to(rgb.dtype)
+    return weight, clipped.any(dim=-1), ~finite.all(dim=-1)
+
+
+def _canonical(frame: torch.Tensor, ax: torch.Tensor, ay: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Normal, tangent, αx, αy with αx >= αy and the tangent's sign fixed (x, then y, >= 0)."""
+    t, b, n = frame.unbind(1)
+    swap = (ay > ax).unsqueeze(-1)
+    t = torch.where(swap, b, t)
+    key = t[:, 0] + 1e-3 * t[:, 1]
+    t = torch.where((key < 0).unsqueeze(-1), -t, t)
+    return n, t, torch.maximum(ax, ay), torch.minimum(ax, ay)
+
+
+def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings: LmSettings,
+               saturation: float | None, cancel: Callable[[], bool] | None) -> FitResult:
+    n_pts, dt, dev = rgb.shape[0], rgb.dtype, rgb.device
+    weight, saturated, invalid = _entry_weights(rgb, saturation)
+    rgb = torch.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0) * weight.unsqueeze(1)
+    grey = rgb.mean(dim=1)
+    geo = point_geometry(rig_t, pos, weight)
+    flags = torch.zeros(n_pts, dtype=torch.int64, device=dev)
+    flags[saturated] |= int(FitFlags.SATURATED)
+    flags[invalid] |= int(FitFlags.INVALID_INPUT)
+
+    # darkness relative to a flat, faint diffuse point at the same place
+    flat = frame_from(torch.tensor([[0.0, 0.0, 1.0]], dtype=dt, device=dev).expand(n_pts, 3))
+    ref = evaluate(geo, flat, torch.full((n_pts,), 0.1, dtype=dt, device=dev),
+                   torch.full((n_pts,), 0.1, dtype=dt, device=dev)).md
+    dark = torch.linalg.vector_norm(grey, dim=-1) <= DARK_RATIO * torch.linalg.vector_norm(ref, dim=-1)
+    few = (weight * (geo.led_factor > 0)).sum(dim=-1) < 8
+    flags[dark] |= int(FitFlags.DARK)
+    flags[few & ~dark] |= int(FitFlags.FEW_SAMPLES)
+    fit_idx = torch.nonzero(~dark & ~few).squeeze(-1)
+
+    frame = flat.clone()
+    ax = torch.full((n_pts,), DEFAULT_ALPHA, dtype=dt, device=dev)
+    ay = ax.clone()
+    iterations = torch.zeros(n_pts, dtype=torch.long, device=dev)
+    if fit_idx.numel():
+        sub_geo = geo.select(fit_idx) if fit_idx.numel() < n_pts else geo
+        sub_y = grey[fit_idx]
+        state = _fit_grey(sub_geo, sub_y, settings, cancel)
+        frame[fit_idx] = state.frame
+        ax[fit_idx] = torch.exp(state.log_ax)
+        ay[fit_idx] = torch.exp(state.log_ay)
+        iterations[fit_idx] = state.iterations
+        not_conv = torch.zeros(n_pts, dtype=torch.bool, device=dev)
+        not_conv[fit_idx] = ~state.converged
+        flags[not_conv] |= int(FitFlags.NOT_CONVERGED)
+
+    terms = evaluate(geo, frame, ax, ay)
+    rho_d, rho_s, residual = _colour_albedo(terms, rgb)
+    rho_d[dark | few] = 0.0
+    rho_s[dark | few] = 0.0
+    if rho_d.shape[1] == 1:  # grey input: the same albedo in R, G, B
+        rho_d, rho_s = rho_d.expand(-1, 3), rho_s.expand(-1, 3)
+    _post_flags(flags, geo, terms, frame, ax, ay, rho_s.mean(dim=1), grey, settings, dark | few)
+    # no lobe to speak of: report the default roughness rather than an arbitrary value
+    nospec = (flags & int(FitFlags.NO_SPECULAR)) > 0
+    ax[nospec] = DEFAULT_ALPHA
+    ay[nospec] = DEFAULT_ALPHA
+    normal, tangent, ax, ay = _canonical(frame, ax, ay)
+    return FitResult(
+        normal=normal.cpu().numpy().astype(np.float32),
+        tangent=tangent.cpu().numpy().astype(np.float32),
+        alpha_x=ax.cpu().numpy().astype(np.float32),
+        alpha_y=ay.cpu().numpy().astype(np.float32),
+        rho_d=rho_d.cpu().numpy().astype(np.float32),
+        rho_s=rho_s.cpu().numpy().astype(np.float32),
+        residual=residual.cpu().numpy().astype(np.float32),
+        flags=flags.cpu().numpy().astype(np.uint32),
+        iterations=iterations.cpu().numpy().astype(np.int32),
+    )
+
+
+def _fit_grey(geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
+              cancel: Callable[[], bool] | None) -> LmState:
+    """LM from the best start; points left with a poor fit retry from their other starts."""
+    starts = ranked_starts(geo, y, settings)
+    state = levenberg_marquardt(geo, y, starts[0], settings, cancel)
+    norm = torch.linalg.vector_norm(y, dim=-1)
+    rel = torch.sqrt(state.cost) / torch.clamp(norm, min=1e-30)
+    # "poor": well above the typical residual of this chunk (which reflects its noise level)
+    threshold = max(RETRY_RESIDUAL, RETRY_FACTOR * float(rel.median()))
+    retry = torch.nonzero(rel > threshold).squeeze(-1)
+    if retry.numel() == 0:
+        return state
+    sub_geo, sub_y = geo.select(retry), y[retry]
+    best = state.take(retry)
+    for alt in starts[1:]:
+        cand = levenberg_marquardt(sub_geo, sub_y, alt.take(retry), settings, cancel)
+        better = cand.cost < best.cost
+        for f in best.__dataclass_fields__:
+            getattr(best, f)[better] = getattr(cand, f)[better]
+    for f in state.__dataclass_fields__:
+        getattr(state, f)[retry] = getattr(best, f)
+    return state
+
+
+def _colour_albedo(terms: Terms, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-channel NNLS ρd, ρs (n, 3) for fixed bases, and the relative RGB residual."""
+    a, b, c, p, q = gram(terms.md, terms.ms, rgb)
+    rho_d, rho_s = nnls2(a, b, c, p, q)
+    model = rho_d.unsqueeze(-1) * terms.md.unsqueeze(1) + rho_s.unsqueeze(-1) * terms.ms.unsqueeze(1)
+    err = torch.linalg.vector_norm((model - rgb).flatten(1), dim=-1)
+    norm = torch.linalg.vector_norm(rgb.flatten(1), dim=-1)
+    residual = torch.where(norm > 0, err / torch.clamp(norm, min=1e-30), err)
+    return rho_d, rho_s, residual
+
+
+def _post_flags(flags: torch.Tensor, geo: PointGeometry, terms: Terms, frame: torch.Tensor,
+                ax: torch.Tensor, ay: torch.Tensor, rho_s: torch.Tensor, grey: torch.Tensor,
+                settings: LmSettings, skipped: torch.Tensor) -> None:
+    spec_norm = rho_s * torch.linalg.vector_norm(terms.ms, dim=-1)
+    nospec = spec_norm < NO_SPECULAR_SHARE * torch.linalg.vector_norm(grey, dim=-1)
+    flags[nospec & ~skipped] |= int(FitFlags.NO_SPECULAR)
+    ratio = torch.maximum(ax, ay) / torch.minimum(ax, ay)
+    flags[(ratio < 1.05) & ~nospec & ~skipped] |= int(FitFlags.ISOTROPIC)
+    n = frame[:, 2]
+    cos_o = torch.sum(n * geo.wo, dim=-1)
+    grazing = (n[:, 2] < GRAZING_COS) | (cos_o < GRAZING_COS)
+    flags[grazing & ~skipped] |= int(FitFlags.GRAZING)
+    lo, hi = settings.alpha_min * 1.001, settings.alpha_max * 0.999
+    at_bound = (torch.minimum(ax, ay) <= lo) | (torch.maximum(ax, ay) >= hi)
+    flags[at_bound & ~nospec & ~skipped] |= int(FitFlags.ALPHA_AT_BOUND)
+
+
+def fit_lumitexels(
+    rig: Rig,
+    lumitexels: np.ndarray | torch.Tensor,
+    positions: np.ndarray | torch.Tensor,
+    device: str = "cpu",
+    progress: Callable[[int, int], None] | None = None,
+    cancel: Callable[[], bool] | None = None,
+    settings: LmSettings | None = None,
+    saturation: float | None = None,
+) -> FitResult:
+    """Fit every lumitexel (N, c) grey or (N, 3, c) RGB seen at ``positions`` (N, 3) mm.
+
+    ``saturation``: lumitexel value at and above which entries count as clipped (left out
+    and flagged); without it a plateau of >= 3 entries at the maximum counts as clipped.
+    Raises CancelledError when ``cancel()`` turns true.
+    """
+    lum = _as_tensor(lumitexels, "lumitexels")
+    pos = _as_tensor(positions, "positions")
+    check_inputs(rig, lum, pos)
+    settings = settings or LmSettings()
+    rig_t = RigTensors.from_rig(rig, device, torch.float32)
+    n = int(lum.shape[0])
+    step = max(16, CHUNK_ELEMENTS // rig.num_leds)
+    parts = []
+    for start in range(0, n, step):
+        if cancel is not None and cancel():
+            raise CancelledError("fitting cancelled")
+        sl = slice(start, min(n, start + step))
+        rgb = lum[sl].to(device=device, dtype=torch.float32)
+        rgb = rgb.unsqueeze(1) if rgb.ndim == 2 else rgb
+        with torch.no_grad():
+            parts.append(_fit_chunk(rig_t, rgb, pos[sl].to(device=device, dtype=torch.float32),
+                                    settings, saturation, cancel))
+        if progress is not None:
+            progress(sl.stop, n)
+    if not parts:
+        return _empty()
+    return FitResult.concatenate(parts)
+
+
+def _empty() -> FitResult:
+    z3 = np.zeros((0, 3), np.float32)
+    z = np.zeros(0, np.float32)
+    return FitResult(z3, z3.copy(), z, z.copy(), z3.copy(), z3.copy(), z.copy(),
+                     np.zeros(0, np.uint32), np.zeros(0, np.int32))
+

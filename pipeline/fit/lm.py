@@ -1,0 +1,165 @@
+"""Batched, box-constrained Levenberg–Marquardt over (frame, ln αx, ln αy, ρd, ρs).
+
+Each point is its own 7-parameter problem; all points of a chunk step together as
+tensors. The damped normal equations (JᵀJ + λ diag JᵀJ) δ = -Jᵀr are solved per point
+(7 x 7, batched). The frame moves by the rotation δω in its own axes, ln α is clipped to
+its box and the albedos of every trial are re-solved exactly by two-variable NNLS, so a
+step is accepted only when the true constrained cost falls. λ adapts per point, and a
+point leaves the working set as soon as it has converged (early stop): the remaining
+iterations touch only the points still moving.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from pipeline.errors import CancelledError
+from pipeline.fit.model import NUM_PARAMS, PointGeometry, Terms, evaluate, rotate_frames
+from pipeline.fit.nnls import gram, nnls2
+
+
+@dataclass(frozen=True)
+class LmSettings:
+    alpha_min: float = 0.005
+    alpha_max: float = 0.6
+    normal_z_min: float = 0.02  # the normal stays in the upper hemisphere (θ <= 88.9°)
+    max_iterations: int = 60
+    ftol: float = 1e-6  # converged when an accepted step lowers the cost by less than this
+    xtol: float = 1e-5  # ... or moves every parameter by less than this
+    lambda_init: float = 1e-2
+    lambda_max: float = 1e8
+    max_rotation: float = 0.35  # rad per step
+    max_log_alpha_step: float = 1.0
+
+
+@dataclass
+class LmState:
+    frame: torch.Tensor  # (N, 3, 3) rows t, b, n
+    log_ax: torch.Tensor
+    log_ay: torch.Tensor
+    rho_d: torch.Tensor
+    rho_s: torch.Tensor
+    cost: torch.Tensor  # (N,) squared residual
+    iterations: torch.Tensor  # (N,) int
+    converged: torch.Tensor  # (N,) bool
+
+    def take(self, idx: torch.Tensor) -> LmState:
+        return LmState(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
+
+
+def solve_albedo(terms: Terms, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Optimal ρd, ρs >= 0 for fixed bases and the resulting squared residual."""
+    a, b, c, p, q = gram(terms.md, terms.ms, y)
+    rd, rs = nnls2(a, b, c, p, q)
+    r = rd.unsqueeze(-1) * terms.md + rs.unsqueeze(-1) * terms.ms - y
+    return rd, rs, torch.sum(r * r, dim=-1)
+
+
+def initial_state(geo: PointGeometry, y: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
+                  alpha_y: torch.Tensor) -> LmState:
+    terms = evaluate(geo, frame, alpha_x, alpha_y)
+    rd, rs, cost = solve_albedo(terms, y)
+    n = len(geo)
+    return LmState(frame, torch.log(alpha_x), torch.log(alpha_y), rd, rs, cost,
+                   torch.zeros(n, dtype=torch.long, device=y.device),
+                   torch.zeros(n, dtype=torch.bool, device=y.device))
+
+
+def _normal_equations(geo: PointGeometry, y: torch.Tensor, s: LmState
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    terms = evaluate(geo, s.frame, torch.exp(s.log_ax), torch.exp(s.log_ay), s.rho_d, s.rho_s)
+    assert terms.jac is not None
+    jac = torch.cat([terms.jac, terms.md.unsqueeze(1), terms.ms.unsqueeze(1)], dim=1)  # (n, 7, c)
+    r = s.rho_d.unsqueeze(-1) * terms.md + s.rho_s.unsqueeze(-1) * terms.ms - y
+    jtj = torch.bmm(jac, jac.transpose(1, 2))
+    g = torch.bmm(jac, r.unsqueeze(-1)).squeeze(-1)
+    return jtj, g
+
+
+def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
+                        settings: LmSettings = LmSettings(),
+                        cancel: Callable[[], bool] | None = None) -> LmState:
+    """Refine ``state`` for every point; returns the final state (same order)."""
+    n = len(geo)
+    dev, dt = y.device, y.dtype
+    lo, hi = math.log(settings.alpha_min), math.log(settings.alpha_max)
+    lam = torch.full((n,), settings.lambda_init, dtype=dt, device=dev)
+    jtj = torch.zeros(n, NUM_PARAMS, NUM_PARAMS, dtype=dt, device=dev)
+    g = torch.zeros(n, NUM_PARAMS, dtype=dt, device=dev)
+    need_jac = torch.ones(n, dtype=torch.bool, device=dev)
+    work = torch.arange(n, device=dev)  # points in the working set
+    wgeo, wy = geo, y
+    eye = torch.eye(NUM_PARAMS, dtype=dt, device=dev)
+    yy = torch.sum(y * y, dim=-1)
+    # a point that fits to float precision is done
+    state.converged |= state.cost <= 1e-10 * yy
+
+    for _ in range(settings.max_iterations):
+        if cancel is not None and cancel():
+            raise CancelledError("fitting cancelled")
+        active_w = ~state.converged[work]
+        if not bool(active_w.any()):
+            break
+        if int(active_w.sum()) < 0.6 * work.numel():
+            keep = torch.nonzero(active_w).squeeze(-1)
+            work, wgeo, wy = work[keep], wgeo.select(keep), wy[keep]
+            active_w = torch.ones(work.numel(), dtype=torch.bool, device=dev)
+        ws = state.take(work)
+        # Jacobians only where the point moved since the last one
+        nj = need_jac[work] & active_w
+        if bool(nj.any()):
+            jidx = torch.nonzero(nj).squeeze(-1)
+            sub = ws.take(jidx)
+            jj, gg = _normal_equations(wgeo.select(jidx) if jidx.numel() < work.numel() else wgeo,
+                                       wy[jidx] if jidx.numel() < work.numel() else wy, sub)
+            jtj[work[jidx]] = jj
+            g[work[jidx]] = gg
+            need_jac[work[jidx]] = False
+
+        h = jtj[work]
+        diag = torch.diagonal(h, dim1=1, dim2=2)
+        floor = 1e-9 * torch.clamp(diag.mean(dim=1, keepdim=True), min=1e-30)
+        damp = torch.clamp(diag, min=0) + floor
+        a = h + (lam[work].unsqueeze(-1) * damp).unsqueeze(-1) * eye
+        delta = -torch.linalg.solve(a + 1e-30 * eye, g[work])
+        delta = torch.nan_to_num(delta, nan=0.0, posinf=0.0, neginf=0.0)
+
+        omega = delta[:, :3]
+        rot = torch.linalg.vector_norm(omega, dim=-1, keepdim=True)
+        omega = omega * torch.clamp(settings.max_rotation / torch.clamp(rot, min=1e-30), max=1.0)
+        step_a = torch.clamp(delta[:, 3:5], -settings.max_log_alpha_step, settings.max_log_alpha_step)
+        frame_t = rotate_frames(ws.frame, omega)
+        lax_t = torch.clamp(ws.log_ax + step_a[:, 0], lo, hi)
+        lay_t = torch.clamp(ws.log_ay + step_a[:, 1], lo, hi)
+        terms = evaluate(wgeo, frame_t, torch.exp(lax_t), torch.exp(lay_t))
+        rd_t, rs_t, cost_t = solve_albedo(terms, wy)
+
+        valid = (frame_t[:, 2, 2] >= settings.normal_z_min) & torch.isfinite(cost_t)
+        accept = active_w & valid & (cost_t < ws.cost)
+        reject = active_w & ~accept
+        gain = ws.cost - cost_t
+        moved = torch.maximum(rot.squeeze(-1), torch.maximum((lax_t - ws.log_ax).abs(),
+                                                              (lay_t - ws.log_ay).abs()))
+
+        acc = work[accept]
+        state.frame[acc] = frame_t[accept]
+        state.log_ax[acc] = lax_t[accept]
+        state.log_ay[acc] = lay_t[accept]
+        state.rho_d[acc] = rd_t[accept]
+        state.rho_s[acc] = rs_t[accept]
+        state.cost[acc] = cost_t[accept]
+        need_jac[acc] = True
+        state.iterations[work[active_w]] += 1
+        lam[acc] = torch.clamp(lam[acc] / 3.0, min=1e-7)
+        rej = work[reject]
+        lam[rej] = lam[rej] * 4.0
+
+        small = (gain <= settings.ftol * ws.cost) | (moved <= settings.xtol)
+        done = (accept & small) | (reject & (lam[work] > settings.lambda_max))
+        done |= accept & (cost_t <= 1e-10 * yy[work])
+        state.converged[work[done]] = True
+    return state

@@ -1,0 +1,415 @@
+"""Reconstruction: a capture session to SVBRDF maps (decode with the L-DAE, then fit).
+
+The maps live on a regular texel grid of the sample plane (pipeline.svbrdf). Each texel
+takes the fit of the camera pixel its centre projects into (nearest pixel), and only
+those pixels are decoded and fitted, at their own plane positions, so the work is
+min(#texels, #pixels) whatever the image size. For a virtual session the grid is that of
+its ground-truth maps; otherwise the sample region at about one texel per camera pixel.
+
+Per pixel and RGB channel, the # photograph values are decoded into a lumitexel by the
+session's model (interface A: decode subtracts the encoded mean itself); an OLAT session
+is its own lumitexel (image k = LED k of the OLAT rig, times the OLAT PWM value / 255).
+The RGB lumitexels are fitted (interface B). A calibration, when the session names one,
+is applied first: colour correction on the measurements, albedo scale on ρd and ρs.
+
+Memory is bounded: the measurements of the needed pixels are gathered image by image
+into an array (in RAM when small, else a memory-mapped file in the output folder), then
+decoded and fitted chunk by chunk. Every finished chunk is saved atomically under
+``OUT/.partial/``, so a cancelled or crashed run resumes where it stopped (docs/reconstruction.md).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pipeline.errors import CancelledError, FileFormatError, LumistageError
+from pipeline.svbrdf import SvbrdfMaps, save_maps
+
+STATE_FORMAT = "lumistage-reconstruct-state"
+STATE_VERSION = 1
+PARTIAL = ".partial"
+DEFAULT_CHUNK_PIXELS = 2048
+RAM_BUDGET_BYTES = 512 << 20  # measurements larger than this go to a memory-mapped file
+_FIT_FIELDS = ("normal", "tangent", "alpha_x", "alpha_y", "rho_d", "rho_s", "residual", "flags")
+
+
+@dataclass(frozen=True)
+class ReconstructEvent:
+    """Progress: ``done`` of ``total`` pixels fitted, in stage load | fit | write | done."""
+
+    done: int
+    total: int
+    message: str
+    stage: str
+
+
+@dataclass(frozen=True)
+class TexelGrid:
+    shape: tuple[int, int]  # (H, W)
+    extent_mm: tuple[float, float, float, float]
+
+    def centres(self) -> np.ndarray:
+        h, w = self.shape
+        x0, y0, x1, y1 = self.extent_mm
+        xs = x0 + (np.arange(w) + 0.5) * (x1 - x0) / w
+        ys = y1 - (np.arange(h) + 0.5) * (y1 - y0) / h
+        gx, gy = np.meshgrid(xs, ys)
+        return np.stack([gx, gy, np.zeros_like(gx)], axis=-1)
+
+
+def resolve_device(device: str) -> str:
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise LumistageError("CUDA was asked for but no CUDA device is available")
+    return device
+
+
+def texel_grid(session: Any, resolution: int | None = None) -> TexelGrid:
+    """The ground truth's grid for a virtual session; else the sample region at ``resolution``.
+
+    Without ``resolution`` the texel size is the camera's coarser pixel footprint at the
+    sample centre, so that every texel has a pixel of its own.
+    """
+    gt_path = session.manifest.get("ground_truth")
+    if resolution is None and gt_path:
+        doc = _read_json(session.folder / gt_path / "maps.json")
+        w, h = doc["size"]
+        return TexelGrid((int(h), int(w)), tuple(float(v) for v in doc["extent_mm"]))  # type: ignore[arg-type]
+    region = session.rig().sample_region
+    cx, cy = region.center
+    sx, sy = region.size
+    extent = (cx - sx / 2, cy - sy / 2, cx + sx / 2, cy + sy / 2)
+    if resolution is None:
+        positions, valid = session.pixel_positions()
+        r, c = np.array(valid.shape) // 2
+        step = max(np.linalg.norm(positions[r, c + 1] - positions[r, c]),
+                   np.linalg.norm(positions[r + 1, c] - positions[r, c]))
+        resolution = max(8, int(np.floor(max(sx, sy) / max(step, 1e-6))))
+    if not 1 <= resolution <= 8192:
+        raise LumistageError(f"map resolution {resolution} is out of range (1 .. 8192)")
+    w = resolution if sx >= sy else max(1, round(resolution * sx / sy))
+    h = resolution if sy >= sx else max(1, round(resolution * sy / sx))
+    return TexelGrid((h, w), extent)  # type: ignore[arg-type]
+
+
+def texel_pixels(camera_model: Any, grid: TexelGrid, valid: np.ndarray) -> np.ndarray:
+    """Flat index of the camera pixel under each texel centre (H, W); -1 where there is none."""
+    uv = camera_model.project(grid.centres().reshape(-1, 3))
+    col = np.floor(uv[:, 0] + 0.5).astype(np.int64)
+    row = np.floor(uv[:, 1] + 0.5).astype(np.int64)
+    height, width = valid.shape
+    inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
+    idx = np.where(inside, row * width + col, -1)
+    ok = inside.copy()
+    ok[inside] = valid.reshape(-1)[idx[inside]]
+    return np.where(ok, idx, -1).reshape(grid.shape)
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise LumistageError(f"{path}: file not found") from None
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(path, f"line {exc.lineno}", exc.msg) from None
+
+
+def _atomic_json(path: Path, doc: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _atomic_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
+    np.savez(tmp, **arrays)
+    with open(tmp, "rb+") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _load_chunk(path: Path, n: int) -> dict[str, np.ndarray] | None:
+    """A saved chunk, or None when it is unreadable or the wrong size (then it is redone)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in _FIT_FIELDS}
+    except (OSError, KeyError, ValueError):
+        return None
+    return arrays if all(a.shape[0] == n for a in arrays.values()) else None
+
+
+@dataclass
+class _Calibration:
+    """The parts of a calibration that reconstruction applies (identity when there is none)."""
+
+    color: np.ndarray  # (3, 3): corrected RGB = color @ camera RGB
+    albedo_scale: float
+    led_power: np.ndarray | None  # (c,) calibrated E_l of the capture rig, or None
+    source: str | None
+
+    @classmethod
+    def of(cls, session: Any) -> _Calibration:
+        cal = session.calibration()
+        if cal is None:
+            return cls(np.eye(3), 1.0, None, None)
+        color = getattr(cal, "color_matrix", None)
+        if color is None:
+            color = getattr(cal, "color_correction", None)
+        scale = getattr(cal, "albedo_scale", 1.0)
+        power = getattr(cal, "led_power", None)
+        color = np.eye(3) if color is None else np.asarray(color, dtype=np.float64).reshape(3, 3)
+        return cls(color, float(1.0 if scale is None else scale),
+                   None if power is None else np.asarray(power, dtype=np.float64),
+                   str(session.manifest["calibration"]["path"]))
+
+
+def _rig_with_power(rig: Any, power: np.ndarray | None) -> Any:
+    """The rig the fit uses: the capture rig with calibrated LED powers when there are some."""
+    if power is None:
+        return rig
+    if power.shape != (rig.num_leds,):
+        raise LumistageError(f"calibration has {power.size} LED powers for {rig.num_leds} LEDs of rig {rig.name!r}")
+    from pipeline.rig import rig_from_dict
+
+    src = json.loads(json.dumps(rig.source))
+    start = 0
+    for board in src["boards"]:
+        n = int(board["columns"]) * int(board["rows"])
+        board["power"] = power[start:start + n].tolist()
+        start += n
+    return rig_from_dict(src, f"{rig.name} (calibrated powers)")
+
+
+class _Plan:
+    """What a session's reconstruction computes: grid, pixels, rigs, decoder, measurement scale."""
+
+    def __init__(self, session: Any, resolution: int | None, device: str) -> None:
+        self.session = session
+        self.kind = session.kind
+        self.grid = texel_grid(session, resolution)
+        positions, valid = session.pixel_positions()
+        self.texel_pixel = texel_pixels(session.camera_model(), self.grid, valid)
+        self.pixels = np.unique(self.texel_pixel[self.texel_pixel >= 0])
+        if self.pixels.size == 0:
+            raise LumistageError(f"{session.folder}: no camera pixel sees the sample region")
+        self.positions = positions.reshape(-1, 3)[self.pixels]
+        self.calibration = _Calibration.of(session)
+        capture_rig = session.rig()
+        self.model = None
+        if self.kind == "patterns":
+            from pipeline.ldae.modelio import load_model
+
+            info = session.manifest.get("model") or {}
+            if not info.get("path"):
+                raise FileFormatError(session.folder / "manifest.json", "model.path",
+                                      "is missing: the session does not say which model made its patterns")
+            self.model = load_model(info["path"], capture_rig).to(device)
+            if info.get("sha256") and info["sha256"] != self.model.sha256:
+                raise LumistageError(f"{session.folder}: the session was captured with another version of model "
+                                     f"{info['path']} (weights SHA-256 differs)")
+            patterns = session.patterns()
+            if not np.array_equal(patterns, self.model.patterns_uint8()):
+                raise LumistageError(f"{session.folder}: the session's patterns are not those of model "
+                                     f"{self.model.path}")
+            self.fit_rig = _rig_with_power(capture_rig, self.calibration.led_power)
+            self.scale = 1.0
+        else:
+            olat = session.olat_rig()
+            power = self.calibration.led_power
+            if power is not None:
+                power = power[np.asarray(session.manifest["olat"]["device_leds"])]
+            self.fit_rig = _rig_with_power(olat, power)
+            self.scale = 255.0 / float(session.manifest["olat"]["value"])
+        self.num_images = session.num_images
+
+    def fingerprint(self) -> str:
+        """Identifies the inputs; partial results of another fingerprint are discarded."""
+        h = hashlib.sha256()
+        h.update((self.session.folder / "manifest.json").read_bytes())
+        h.update(self.pixels.tobytes())
+        h.update(np.asarray(self.grid.extent_mm).tobytes())
+        h.update(self.calibration.color.tobytes())
+        if self.model is not None:
+            h.update(self.model.sha256.encode())
+        return h.hexdigest()
+
+
+def _gather_measurements(plan: _Plan, partial: Path, cancel: Callable[[], bool] | None
+                         ) -> Iterator[tuple[int, np.ndarray | None]]:
+    """Yield (images read, None) while reading, then (total, array (P, #, 3) float32)."""
+    p, k = plan.pixels.size, plan.num_images
+    nbytes = p * k * 3 * 4
+    if nbytes <= RAM_BUDGET_BYTES:
+        meas = np.empty((p, k, 3), np.float32)
+    else:
+        meas = np.lib.format.open_memmap(partial / "measurements.npy", mode="w+", dtype=np.float32,
+                                         shape=(p, k, 3))
+    for i in range(k):
+        if cancel is not None and cancel():
+            raise CancelledError("reconstruction cancelled")
+        img = plan.session.image(i).reshape(-1, 3)
+        meas[:, i, :] = img[plan.pixels]
+        yield i + 1, None
+    yield k, meas
+
+
+def _lumitexels(plan: _Plan, meas: np.ndarray, device: str) -> torch.Tensor:
+    """Calibrated measurements of a chunk (n, #, 3) to RGB lumitexels (n, 3, c)."""
+    m = torch.as_tensor(np.asarray(meas, dtype=np.float32), device=device)
+    color = torch.as_tensor(plan.calibration.color, dtype=torch.float32, device=device)
+    m = torch.einsum("ij,nkj->nki", color, m)
+    n, k, _ = m.shape
+    if plan.model is None:
+        return (m * plan.scale).permute(0, 2, 1).contiguous()
+    decoded = plan.model.decode(m.permute(0, 2, 1).reshape(n * 3, k))
+    return decoded.reshape(n, 3, -1)
+
+
+def reconstruct_steps(
+    session_folder: str | Path,
+    out_folder: str | Path,
+    device: str = "cpu",
+    chunk_pixels: int = DEFAULT_CHUNK_PIXELS,
+    cancel: Callable[[], bool] | None = None,
+    resume: bool = True,
+    resolution: int | None = None,
+) -> Iterator[ReconstructEvent]:
+    """The reconstruction as a generator of progress events (a studio worker drives it)."""
+    from pipeline.acquisition.session import Session
+    from pipeline.fit import fit_lumitexels
+
+    t0 = time.perf_counter()
+    device = resolve_device(device)
+    session = Session.open(session_folder)
+    if session.missing():
+        raise LumistageError(f"{session.folder}: session is incomplete ({len(session.missing())} of "
+                             f"{session.num_images} images missing); finish it with lumistage capture --resume")
+    if chunk_pixels < 1:
+        raise LumistageError(f"chunk size must be >= 1 pixel, got {chunk_pixels}")
+    out = Path(out_folder)
+    if out.resolve() == Path(session.folder).resolve():
+        raise LumistageError(f"{out}: the maps folder must not be the session folder")
+    plan = _Plan(session, resolution, device)
+    partial = out / PARTIAL
+    state = {"format": STATE_FORMAT, "version": STATE_VERSION, "fingerprint": plan.fingerprint(),
+             "chunk_pixels": int(chunk_pixels), "pixels": int(plan.pixels.size)}
+    if partial.exists():
+        old = None
+        try:
+            old = _read_json(partial / "state.json")
+        except LumistageError:
+            pass
+        if not resume or old != state:
+            shutil.rmtree(partial)
+    partial.mkdir(parents=True, exist_ok=True)
+    _atomic_json(partial / "state.json", state)
+
+    total = int(plan.pixels.size)
+    starts = list(range(0, total, chunk_pixels))
+    chunk_files = [partial / f"chunk_{i:05d}.npz" for i in range(len(starts))]
+    results: list[dict[str, np.ndarray] | None] = [
+        _load_chunk(f, min(total, s + chunk_pixels) - s) if f.exists() else None
+        for f, s in zip(chunk_files, starts, strict=True)]
+    done = sum(min(total, s + chunk_pixels) - s for s, r in zip(starts, results, strict=True) if r is not None)
+    if done:
+        yield ReconstructEvent(done, total, f"resuming: {done} of {total} pixels already fitted", "fit")
+    meas = None
+    if done < total:
+        for read, arr in _gather_measurements(plan, partial, cancel):
+            if arr is None:
+                if read % 16 == 0 or read == plan.num_images:
+                    yield ReconstructEvent(done, total, f"reading image {read}/{plan.num_images}", "load")
+            else:
+                meas = arr
+    for i, (start, chunk_file) in enumerate(zip(starts, chunk_files, strict=True)):
+        if results[i] is not None:
+            continue
+        if cancel is not None and cancel():
+            raise CancelledError("reconstruction cancelled")
+        assert meas is not None
+        sl = slice(start, min(total, start + chunk_pixels))
+        lum = _lumitexels(plan, meas[sl], device)
+        fit = fit_lumitexels(plan.fit_rig, lum, plan.positions[sl], device=device, cancel=cancel)
+        arrays = {k: np.asarray(getattr(fit, k)) for k in _FIT_FIELDS}
+        _atomic_npz(chunk_file, arrays)
+        results[i] = arrays
+        done += sl.stop - sl.start
+        rate = done / max(time.perf_counter() - t0, 1e-9)
+        yield ReconstructEvent(done, total, f"fitted {done}/{total} pixels ({rate:.0f} px/s)", "fit")
+    del meas
+    yield ReconstructEvent(total, total, "writing maps", "write")
+    fits = {k: np.concatenate([r[k] for r in results if r is not None]) for k in _FIT_FIELDS}
+    maps = _assemble(plan, fits, time.perf_counter() - t0, device)
+    save_maps(maps, out)
+    shutil.rmtree(partial, ignore_errors=True)
+    yield ReconstructEvent(total, total, f"wrote {out}", "done")
+
+
+def _assemble(plan: _Plan, fits: dict[str, np.ndarray], seconds: float, device: str) -> SvbrdfMaps:
+    """Texel maps from the per-pixel fits (nearest pixel); texels with no pixel are masked."""
+    h, w = plan.grid.shape
+    tp = plan.texel_pixel.reshape(-1)
+    mask = tp >= 0
+    slot = np.searchsorted(plan.pixels, np.where(mask, tp, plan.pixels[0]))
+
+    def take(name: str, default: np.ndarray) -> np.ndarray:
+        vals = fits[name][slot]
+        vals[~mask] = default
+        return vals.reshape(h, w, *vals.shape[1:])
+
+    scale = plan.calibration.albedo_scale
+    info = plan.session.manifest
+    return SvbrdfMaps(
+        normal=take("normal", np.array([0.0, 0.0, 1.0])).astype(np.float32),
+        tangent=take("tangent", np.array([1.0, 0.0, 0.0])).astype(np.float32),
+        alpha_x=take("alpha_x", np.array(0.1)).astype(np.float32),
+        alpha_y=take("alpha_y", np.array(0.1)).astype(np.float32),
+        rho_d=(take("rho_d", np.zeros(3)) * scale).astype(np.float32),
+        rho_s=(take("rho_s", np.zeros(3)) * scale).astype(np.float32),
+        extent_mm=plan.grid.extent_mm,
+        residual=take("residual", np.array(0.0)).astype(np.float32),
+        flags=take("flags", np.array(0)).astype(np.uint32),
+        mask=mask.reshape(h, w),
+        metadata={
+            "source": "lumistage reconstruct",
+            "session": str(Path(plan.session.folder).resolve()),
+            "session_kind": plan.kind,
+            "rig": {"name": info["rig"]["name"], "hash": info["rig"]["hash"]},
+            "fit_rig": plan.fit_rig.name,
+            "model": None if plan.model is None else {"path": str(plan.model.path), "sha256": plan.model.sha256},
+            "calibration": plan.calibration.source,
+            "pixels_fitted": int(plan.pixels.size),
+            "texel_to_pixel": "nearest camera pixel to the texel centre",
+            "seconds": round(seconds, 3),
+            "device": device,
+        },
+    )
+
+
+def reconstruct_session(
+    session_folder: str | Path,
+    out_folder: str | Path,
+    device: str = "cpu",
+    chunk_pixels: int = DEFAULT_CHUNK_PIXELS,
+    progress: Callable[[int, int], None] | None = None,
+    cancel: Callable[[], bool] | None = None,
+    resume: bool = True,
+    resolution: int | None = None,
+) -> Path:
+    """Interface G: reconstruct a session into a maps folder and return its path."""
+    for event in reconstruct_steps(session_folder, out_folder, device, chunk_pixels, cancel, resume, resolution):
+        if progress is not None:
+            progress(event.done, event.total)
+    return Path(out_folder)

@@ -1,0 +1,111 @@
+"""L-DAE training (tiny runs), resume, PCA baseline, pattern export and evaluation."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.errors import CancelledError, LumistageError
+from pipeline.ldae.config import TrainConfig
+from pipeline.ldae.modelio import load_model
+from pipeline.ldae.train import build_net, resolve_device, train, validation_l_auto
+
+TINY = [16, 16, 16, 16, 16, 16, 32, 32, 32, 32]
+
+
+def tiny_config(**kw) -> TrainConfig:
+    base = dict(rig="mini", num_patterns=4, steps=40, lr=1e-3, lr_final=1e-4, batch_size=20,
+                hidden_widths=TINY, validation_size=200, mean_samples=400, pca_samples=600,
+                report_every=10, validate_every=20, checkpoint_every=20, device="cpu")
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def run_all(*args, **kw):
+    return list(train(*args, **kw))
+
+
+def test_training_lowers_validation_loss_and_writes_run(tmp_path, mini_rig):
+    cfg = tiny_config(steps=60)
+    from pipeline.synthesis import fixed_set
+
+    net0 = build_net(mini_rig, cfg, resolve_device("cpu"))
+    val = fixed_set(mini_rig, cfg.validation_size, seed=cfg.validation_seed)
+    before = validation_l_auto(net0, val, quantize=True)
+    events = run_all(tmp_path / "run", cfg, rig=mini_rig)
+    kinds = [e.kind for e in events]
+    assert kinds.count("progress") == 6 and kinds.count("validation") == 3 and kinds[-1] == "done"
+    vals = [e.l_auto for e in events if e.kind == "validation"]
+    assert vals[-1] < before
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert {r["kind"] for r in rows} == {"train", "validation"}
+    assert (tmp_path / "run" / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    model = load_model(tmp_path / "run" / "model", mini_rig)
+    assert model.sidecar["metrics"]["val_l_auto_uint8"] == pytest.approx(min(
+        e.extra["val_l_auto_uint8"] for e in events if e.kind == "validation"))
+    assert model.sidecar["training"]["num_patterns"] == 4
+    with pytest.raises(LumistageError, match="--resume"):
+        run_all(tmp_path / "run", cfg, rig=mini_rig)
+
+
+def test_cancel_leaves_checkpoint_and_resume_matches_uninterrupted(tmp_path, mini_rig):
+    cfg = tiny_config(steps=40, quantize_in_loop=True, noise_in_loop=0.02)
+    run_all(tmp_path / "a", cfg, rig=mini_rig)
+    calls = {"n": 0}
+
+    def cancel() -> bool:
+        calls["n"] += 1
+        return calls["n"] > 25  # stops after step 25, between checkpoints
+
+    with pytest.raises(CancelledError):
+        run_all(tmp_path / "b", cfg, rig=mini_rig, cancel=cancel)
+    state = json.loads((tmp_path / "b" / "checkpoint" / "state.json").read_text())
+    assert state["step"] == 25
+    events = run_all(tmp_path / "b", cfg, resume=True, rig=mini_rig)
+    assert events[0].step > 25 and events[-1].step == 40
+    a = load_model(tmp_path / "a" / "model")
+    b = load_model(tmp_path / "b" / "model")
+    assert a.sidecar["step"] == b.sidecar["step"]
+    for key, value in a.net.state_dict().items():
+        assert torch.allclose(value.float(), b.net.state_dict()[key].float(), atol=1e-6), key
+
+
+def test_pca_encoder_is_fixed_and_physical(tmp_path, mini_rig):
+    cfg = tiny_config(encoder="pca", steps=20, validate_every=20)
+    run_all(tmp_path / "pca", cfg, rig=mini_rig)
+    model = load_model(tmp_path / "pca" / "model", mini_rig)
+    p = model.patterns_float()
+    assert model.kind == "pca"
+    assert p.min() >= 0 and p.max() <= 1
+    assert np.allclose(p * 255, np.round(p * 255), atol=1e-4)  # exactly 8-bit
+    assert np.allclose(p.max(axis=1), 1.0) and np.allclose(p.min(axis=1), 0.0)
+    net0 = build_net(mini_rig, cfg, resolve_device("cpu"))
+    assert np.allclose(net0.patterns.detach().numpy(), p)  # training did not move them
+
+
+def test_patterns_export_and_eval(tmp_path, mini_rig):
+    from pipeline.ldae.evaluate import evaluate
+    from pipeline.ldae.patterns import export_patterns, read_patterns
+
+    run_all(tmp_path / "r", tiny_config(steps=20), rig=mini_rig)
+    run_all(tmp_path / "p", tiny_config(steps=20, encoder="pca"), rig=mini_rig)
+    model = load_model(tmp_path / "r" / "model", mini_rig)
+    doc = export_patterns(model, mini_rig, tmp_path / "pat", samples=100)
+    arr, side = read_patterns(tmp_path / "pat", mini_rig)
+    assert arr.dtype == np.uint8 and arr.shape == (4, 640)
+    assert np.array_equal(arr, model.patterns_uint8())
+    assert len(list((tmp_path / "pat").glob("pattern_*.png"))) == 4
+    assert side["encoded_mean"] == pytest.approx(list(model.encoded_mean()))
+    assert set(doc["l_auto"]) >= {"float_patterns", "uint8_patterns"}
+    baseline = load_model(tmp_path / "p" / "model", mini_rig)
+    ev = evaluate(model, mini_rig, baseline, samples=200, seed=5, kappas=(0.0, 0.05))
+    assert set(ev["l_auto"]) == {"ldae", "ldae_pinv", "pca_pinv", "pca_decoder", "mean"}
+    for row in ev["l_auto"].values():
+        assert set(row) == {"float", "uint8", "noise"} and set(row["noise"]) == {"0", "0.05"}
+        assert all(np.isfinite(v) and v >= 0 for v in [row["float"], row["uint8"], *row["noise"].values()])
+    # Noise hurts the linear decoder; the noiseless entry equals the 8-bit one.
+    assert ev["l_auto"]["ldae_pinv"]["noise"]["0.05"] > ev["l_auto"]["ldae_pinv"]["noise"]["0"]
+    assert ev["l_auto"]["ldae"]["noise"]["0"] == pytest.approx(ev["l_auto"]["ldae"]["uint8"])

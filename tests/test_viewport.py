@@ -1,0 +1,145 @@
+"""The relight viewport's shaders against pipeline.render, headless (EGL) and in the Qt widget."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.metrics import compare_renders, psnr
+from pipeline.render import DiskLight, PointLight, render_maps
+
+moderngl = pytest.importorskip("moderngl")
+
+LIGHTS = [
+    PointLight((30.0, -40.0, 150.0)),
+    PointLight((-80.0, 60.0, 90.0), 2.0e5, (0.5, -0.3, -1.0)),
+    DiskLight((60.0, 20.0, 160.0), 40.0),
+    DiskLight((-50.0, -90.0, 120.0), 15.0, 8.0e4),
+]
+
+
+@pytest.fixture(scope="module")
+def gl():
+    from widgets.gl_renderer import standalone
+
+    try:
+        ctx, renderer = standalone()  # EGL without a display, GLX under Xvfb (see default_backend)
+    except Exception as exc:  # pragma: no cover - depends on the machine's GL
+        pytest.skip(f"no EGL context: {exc}")
+    yield renderer
+    renderer.release()
+    ctx.release()
+
+
+@pytest.fixture(scope="module")
+def maps():
+    from test_render import random_maps
+
+    m = random_maps(40, 56, seed=7)
+    m.rho_s[::3] *= 0.0  # some purely diffuse rows, some shiny ones
+    m.alpha_x[5:9] = m.alpha_y[5:9] = 0.02
+    return m
+
+
+@pytest.mark.parametrize("light", LIGHTS, ids=["point", "led-like", "disk", "small-disk"])
+def test_texel_space_matches_render_maps(gl, maps, light):
+    view = (10.0, -180.0, 210.0)
+    gl.set_maps(maps)
+    gl.set_light(light)
+    got = gl.render_texel_space(view)
+    ref = render_maps(maps, light, view)
+    assert got.shape == ref.shape and ref.max() > 0
+    assert psnr(ref, got, peak=float(ref.max())) >= 40.0
+    assert compare_renders(ref, got)["psnr_db"] >= 40.0
+    # a different view is a different image: the comparison can fail
+    other = render_maps(maps, light, (150.0, 100.0, 80.0))
+    assert psnr(ref, other, peak=float(ref.max())) < 40.0
+
+
+def test_egl_context_without_display_matches_render_maps(tmp_path, maps):
+    """The headless path proper: a fresh process with no DISPLAY, EGL forced."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from pipeline.svbrdf import save_maps
+
+    save_maps(maps, tmp_path / "maps", previews=False)
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    root = Path(__file__).resolve().parent.parent
+    out = subprocess.run([sys.executable, "-m", "widgets.gl_renderer", str(tmp_path / "maps"), "egl"],
+                         cwd=root, env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    values = [float(line.split()[-1]) for line in out.stdout.splitlines() if "psnr_db" in line]
+    assert len(values) == 4 and min(values) >= 40.0, out.stdout
+
+
+def test_masked_texels_are_black(gl, maps):
+    m = maps
+    m2 = type(m)(**{**m.__dict__, "mask": np.ones(m.shape, bool)})
+    m2.mask[:, :10] = False
+    gl.set_maps(m2)
+    gl.set_light(LIGHTS[0])
+    got = gl.render_texel_space((0.0, -200.0, 200.0))
+    assert np.all(got[:, :10] == 0) and got[:, 10:].max() > 0
+
+
+def test_view_image_shows_the_plane_and_light(gl, maps):
+    from widgets.gl_renderer import OrbitCamera
+
+    gl.set_maps(maps)
+    gl.set_light(PointLight((0.0, 0.0, 150.0)))
+    cam = OrbitCamera(distance_mm=300.0)
+    img = gl.render_view_image((160, 120), cam)
+    assert img.shape == (120, 160, 3)
+    centre = img[50:70, 70:90].astype(float).mean()
+    corner = img[:5, :5].astype(float).mean()
+    assert centre > corner + 20  # the lit plane is in the middle, background at the corners
+    brighter = gl.render_view_image((160, 120), cam, exposure_stops=2.0, markers=False)
+    assert brighter[50:70, 70:90].astype(float).mean() > centre
+
+
+def test_orbit_camera_ray_hits_the_target():
+    from widgets.gl_renderer import OrbitCamera
+
+    cam = OrbitCamera.from_position((0.0, -200.0, 200.0))
+    np.testing.assert_allclose(cam.eye(), [0, -200, 200], atol=1e-9)
+    origin, d = cam.ray(0.0, 0.0, 4 / 3)
+    s = -origin[2] / d[2]
+    np.testing.assert_allclose(origin + s * d, [0, 0, 0], atol=1e-6)
+
+
+def test_relight_view_widget(qtbot):
+    from PySide6.QtGui import QGuiApplication
+
+    if QGuiApplication.platformName() in ("offscreen", "minimal"):
+        pytest.skip("QOpenGLWidget needs a real (X or Xvfb) platform")
+    from test_render import random_maps
+
+    from widgets.relight_view import RelightView
+
+    view = RelightView()
+    qtbot.addWidget(view)
+    view.resize(320, 240)
+    view.show()
+    qtbot.waitExposed(view)
+    view.set_maps(random_maps(20, 28, seed=8))
+    view.set_view((0.0, -200.0, 200.0))
+    first = view.grab_image()
+    assert first.width() > 0
+    with qtbot.waitSignal(view.light_moved, timeout=1000) as blocker:
+        view.set_point_light((-60.0, 50.0, 120.0))
+    assert blocker.args == [-60.0, 50.0, 120.0]
+    second = view.grab_image()
+    assert first != second  # moving the light changes the picture
+    with qtbot.waitSignal(view.light_moved, timeout=1000):
+        qtbot.mousePress(view, __import__("PySide6.QtCore", fromlist=["Qt"]).Qt.MouseButton.LeftButton,
+                         pos=view.rect().center())
+    x, y, z = view.light().position
+    assert z == 120.0 and abs(x) < 15 and abs(y) < 15  # above the plane point under the mouse
+    view.set_disk_light((0.0, 0.0, 150.0), 30.0)
+    view.set_exposure(1.0)
+    view.orbit(20.0, -10.0)
+    assert abs(view.camera().azimuth_deg - (-70.0)) < 1e-9
+    assert not view.grab_image().isNull()

@@ -1,0 +1,217 @@
+"""RelightView: the Preview viewport, an SVBRDF on the sample plane relit in real time.
+
+A QOpenGLWidget whose moderngl context comes from Qt's; the shading is
+widgets.gl_renderer (same GLSL as the headless tests, same BRDF as pipeline.render).
+Mouse: left-drag moves the light in its horizontal plane, right-drag (or Shift+left)
+orbits the view, the wheel zooms; Ctrl+wheel raises or lowers the light.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from PySide6.QtCore import QPointF, Qt, Signal
+from PySide6.QtGui import QImage, QMouseEvent, QWheelEvent
+from PySide6.QtOpenGLWidgets import QOpenGLWidget
+
+from pipeline.render import DiskLight, Light, PointLight
+from pipeline.svbrdf import SvbrdfMaps
+from widgets.gl_renderer import OrbitCamera, RelightRenderer
+
+_ORBIT_DEG_PER_PIXEL = 0.4
+_MIN_ELEVATION, _MAX_ELEVATION = 5.0, 89.0
+
+
+class RelightView(QOpenGLWidget):
+    """Relit sample plane. Positions in mm, exposure in stops, light power in lumitexel units."""
+
+    light_moved = Signal(float, float, float)  # new light position (or disk centre), mm
+    view_changed = Signal(float, float, float)  # new view (eye) position, mm
+    gl_error = Signal(str)  # the GL context or shaders failed; the message says why
+
+    def __init__(self, parent=None) -> None:
+        super().__init__(parent)
+        self.setMinimumSize(240, 180)
+        self.setFocusPolicy(Qt.FocusPolicy.StrongFocus)
+        self.setToolTip("Left-drag: move the light · Right-drag or Shift+drag: orbit · Wheel: zoom · "
+                        "Ctrl+wheel: light height")
+        self._ctx = None
+        self._renderer: RelightRenderer | None = None
+        self._maps: SvbrdfMaps | None = None
+        self._maps_dirty = False
+        self._light: Light = PointLight((40.0, -40.0, 150.0))
+        self._camera = OrbitCamera()
+        self._exposure = 0.0
+        self._drag: tuple[Qt.MouseButton, QPointF] | None = None
+        self._drag_moves_light = False
+
+    # ---- public API --------------------------------------------------------------------
+    def set_maps(self, maps: SvbrdfMaps) -> None:
+        maps.validate()
+        self._maps, self._maps_dirty = maps, True
+        x0, y0, x1, y1 = maps.extent_mm
+        span = max(x1 - x0, y1 - y0)
+        self._camera.distance_mm = max(self._camera.distance_mm, 0.5 * span / math.tan(
+            math.radians(self._camera.fov_y_deg / 2)) * 1.3)
+        self.update()
+
+    def maps(self) -> SvbrdfMaps | None:
+        return self._maps
+
+    def set_point_light(self, position: tuple[float, float, float], power: float | None = None) -> None:
+        self._set_light(PointLight(tuple(float(v) for v in position), power))  # type: ignore[arg-type]
+
+    def set_disk_light(self, center: tuple[float, float, float], radius: float, power: float | None = None,
+                       normal: tuple[float, float, float] | None = None) -> None:
+        self._set_light(DiskLight(tuple(float(v) for v in center), float(radius), power, normal))  # type: ignore[arg-type]
+
+    def set_light(self, light: Light) -> None:
+        self._set_light(light)
+
+    def light(self) -> Light:
+        return self._light
+
+    def set_view(self, position: tuple[float, float, float]) -> None:
+        """Look at the sample centre from ``position`` (mm)."""
+        fov = self._camera.fov_y_deg
+        self._camera = OrbitCamera.from_position(position, fov)
+        self._view_changed()
+
+    def set_orbit(self, azimuth_deg: float, elevation_deg: float, distance_mm: float | None = None) -> None:
+        self._camera.azimuth_deg = float(azimuth_deg)
+        self._camera.elevation_deg = float(np.clip(elevation_deg, _MIN_ELEVATION, _MAX_ELEVATION))
+        if distance_mm is not None:
+            self._camera.distance_mm = max(1.0, float(distance_mm))
+        self._view_changed()
+
+    def orbit(self, d_azimuth_deg: float, d_elevation_deg: float) -> None:
+        self.set_orbit(self._camera.azimuth_deg + d_azimuth_deg, self._camera.elevation_deg + d_elevation_deg)
+
+    def camera(self) -> OrbitCamera:
+        return dataclasses.replace(self._camera)
+
+    def view_position(self) -> tuple[float, float, float]:
+        e = self._camera.eye()
+        return float(e[0]), float(e[1]), float(e[2])
+
+    def set_exposure(self, stops: float) -> None:
+        self._exposure = float(stops)
+        self.update()
+
+    def exposure(self) -> float:
+        return self._exposure
+
+    def grab_image(self) -> QImage:
+        """The current frame (renders if needed)."""
+        return self.grabFramebuffer()
+
+    # ---- internals -----------------------------------------------------------------------
+    def _set_light(self, light: Light) -> None:
+        light.points()  # validates: a bad light raises here, not in paintGL
+        self._light = light
+        pos = light.position if isinstance(light, PointLight) else light.center
+        self.update()
+        self.light_moved.emit(float(pos[0]), float(pos[1]), float(pos[2]))
+
+    def _view_changed(self) -> None:
+        self.update()
+        self.view_changed.emit(*self.view_position())
+
+    def _move_light_to(self, pos: tuple[float, float, float]) -> None:
+        if isinstance(self._light, PointLight):
+            self._set_light(dataclasses.replace(self._light, position=pos))
+        else:
+            self._set_light(dataclasses.replace(self._light, center=pos))
+
+    def _light_position(self) -> tuple[float, float, float]:
+        return self._light.position if isinstance(self._light, PointLight) else self._light.center
+
+    # ---- Qt overrides ----------------------------------------------------------------------
+    def initializeGL(self) -> None:
+        import moderngl
+
+        try:
+            self._ctx = moderngl.create_context()
+            self._renderer = RelightRenderer(self._ctx)
+        except Exception as exc:  # no usable GL: say so instead of crashing the window
+            self._renderer = None
+            self.gl_error.emit(f"the relight viewport needs OpenGL 3.3: {exc}")
+            return
+        self._maps_dirty = self._maps is not None
+        ctx = self.context()
+        if ctx is not None:
+            ctx.aboutToBeDestroyed.connect(self._release_gl)
+
+    def _release_gl(self) -> None:
+        if self._renderer is not None:
+            self.makeCurrent()
+            self._renderer.release()
+            self.doneCurrent()
+            self._renderer = None
+
+    def paintGL(self) -> None:
+        if self._ctx is None:
+            return
+        fbo = self._ctx.detect_framebuffer(self.defaultFramebufferObject())
+        ratio = self.devicePixelRatioF()
+        size = (max(1, round(self.width() * ratio)), max(1, round(self.height() * ratio)))
+        if self._renderer is None or self._maps is None:
+            fbo.use()
+            fbo.clear(0.12, 0.12, 0.13, 1.0)
+            return
+        if self._maps_dirty:
+            self._renderer.set_maps(self._maps)
+            self._maps_dirty = False
+        self._renderer.set_light(self._light)
+        self._renderer.render_view(fbo, size, self._camera, self._exposure)
+
+    def mousePressEvent(self, event: QMouseEvent) -> None:
+        button = event.button()
+        shift = bool(event.modifiers() & Qt.KeyboardModifier.ShiftModifier)
+        self._drag_moves_light = button == Qt.MouseButton.LeftButton and not shift
+        self._drag = (button, event.position())
+        if self._drag_moves_light:
+            self._drag_light(event.position())
+        event.accept()
+
+    def mouseMoveEvent(self, event: QMouseEvent) -> None:
+        if self._drag is None:
+            return
+        if self._drag_moves_light:
+            self._drag_light(event.position())
+        else:
+            delta = event.position() - self._drag[1]
+            self._drag = (self._drag[0], event.position())
+            self.orbit(-delta.x() * _ORBIT_DEG_PER_PIXEL, delta.y() * _ORBIT_DEG_PER_PIXEL)
+        event.accept()
+
+    def mouseReleaseEvent(self, event: QMouseEvent) -> None:
+        self._drag = None
+        event.accept()
+
+    def wheelEvent(self, event: QWheelEvent) -> None:
+        steps = event.angleDelta().y() / 120.0
+        if event.modifiers() & Qt.KeyboardModifier.ControlModifier:
+            x, y, z = self._light_position()
+            self._move_light_to((x, y, max(1.0, z * 1.1**steps)))
+        else:
+            self._camera.distance_mm = max(10.0, self._camera.distance_mm / 1.1**steps)
+            self._view_changed()
+        event.accept()
+
+    def _drag_light(self, pos: QPointF) -> None:
+        """Put the light above the point of the sample plane under the mouse, at its height."""
+        w, h = max(1, self.width()), max(1, self.height())
+        ndc_x = 2.0 * pos.x() / w - 1.0
+        ndc_y = 1.0 - 2.0 * pos.y() / h
+        origin, direction = self._camera.ray(ndc_x, ndc_y, w / h)
+        z = self._light_position()[2]
+        if abs(direction[2]) < 1e-9:
+            return
+        s = -origin[2] / direction[2]
+        if s <= 0:
+            return
+        hit = origin + s * direction
+        self._move_light_to((float(hit[0]), float(hit[1]), z))
