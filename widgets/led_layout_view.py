@@ -1,11 +1,14 @@
 """The rig's five LED boards unfolded in 2-D, each LED coloured by a value (a pattern, a state).
 
-Takes a ``pipeline.rig.Rig`` and a (c,) array in lumitexel order. The picture is the one
-``pipeline.layout_image`` draws for the command line (inferno colour map), so the studio and
-the PNGs agree; hovering an LED shows its index, board, row/column and value.
+Takes a ``pipeline.rig.Rig`` and a (c,) array in lumitexel order. The picture has the geometry and
+colours ``pipeline.layout_image`` draws for the command line (inferno colour map), so the
+studio and the PNGs agree; it is painted by indexing a per-rig label image (fast enough to
+redraw 10,240 LEDs many times a second); hovering an LED shows its index, board, row/column and value.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from PySide6.QtCore import QPoint, QRect, QSize, Qt, Signal
@@ -15,6 +18,58 @@ from PySide6.QtWidgets import QSizePolicy, QToolTip, QWidget
 from widgets._qimage import rgb_to_qimage
 
 MARGIN = 12
+BACKGROUND = 24
+
+
+@dataclass(frozen=True)
+class LayoutGeometry:
+    """Where each LED's square lies in the picture, and which LED each pixel shows (-1: none)."""
+
+    px: np.ndarray  # (c,) left column of each LED's square
+    py: np.ndarray  # (c,) top row
+    cell: int
+    labels: np.ndarray  # (H, W) int32
+    boards: dict[str, tuple[float, float]]  # board name -> picture position of its label
+
+
+_GEOMETRY_CACHE: dict[tuple[str, float], LayoutGeometry] = {}
+
+
+def layout_geometry(rig, scale: float) -> LayoutGeometry:
+    """The geometry ``pipeline.layout_image.layout_image`` uses, computed once per rig and scale."""
+    key = (rig.hash, float(scale))
+    if key in _GEOMETRY_CACHE:
+        return _GEOMETRY_CACHE[key]
+    layout = rig.layout
+    pitch = min(min(b.pitch) for b in rig.boards)
+    cell = max(1, round(pitch * scale * 0.85))
+    lo, hi = layout.min(axis=0), layout.max(axis=0)
+    w = int(np.ceil((hi[0] - lo[0]) * scale)) + 2 * MARGIN + cell
+    h = int(np.ceil((hi[1] - lo[1]) * scale)) + 2 * MARGIN + cell
+    px = np.round((layout[:, 0] - lo[0]) * scale).astype(int) + MARGIN
+    py = np.round((hi[1] - layout[:, 1]) * scale).astype(int) + MARGIN
+    labels = np.full((h, w), -1, dtype=np.int32)
+    for i, (x, y) in enumerate(zip(px, py, strict=True)):  # later LEDs overwrite, as cv2 draws them
+        labels[y:y + cell, x:x + cell] = i
+    boards = {}
+    start = 0
+    for b in rig.boards:
+        sl = slice(start, start + b.num_leds)
+        start += b.num_leds
+        boards[b.name] = (float(px[sl].mean() + cell / 2), float(py[sl].min()) - 8.0)
+    geo = LayoutGeometry(px, py, cell, labels, boards)
+    if len(_GEOMETRY_CACHE) > 32:
+        _GEOMETRY_CACHE.clear()
+    _GEOMETRY_CACHE[key] = geo
+    return geo
+
+
+def paint_layout(geo: LayoutGeometry, colours: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8: each LED's square in its colour (c, 3), vectorized."""
+    img = np.full((*geo.labels.shape, 3), BACKGROUND, dtype=np.uint8)
+    on = geo.labels >= 0
+    img[on] = np.asarray(colours, dtype=np.uint8)[geo.labels[on]]
+    return img
 
 
 class LedLayoutView(QWidget):
@@ -67,17 +122,12 @@ class LedLayoutView(QWidget):
         return 560.0 / max(width, 1.0)
 
     def _render(self) -> None:
-        from pipeline.layout_image import colormap, layout_image
+        from pipeline.layout_image import colormap
 
-        rig, s = self.rig, self._scale()
-        colours = colormap(self.values, self.vmin, self.vmax)
-        self._image = rgb_to_qimage(layout_image(rig, colours, scale=s, margin=MARGIN))
-        layout = rig.layout
-        lo, hi = layout.min(axis=0), layout.max(axis=0)
-        pitch = min(min(b.pitch) for b in rig.boards)
-        self._cell = max(1, round(pitch * s * 0.85))
-        self._px = np.round((layout[:, 0] - lo[0]) * s).astype(int) + MARGIN
-        self._py = np.round((hi[1] - layout[:, 1]) * s).astype(int) + MARGIN
+        geo = layout_geometry(self.rig, self._scale())
+        self._px, self._py, self._cell, self._labels = geo.px, geo.py, geo.cell, geo.labels
+        self._boards = geo.boards
+        self._image = rgb_to_qimage(paint_layout(geo, colormap(self.values, self.vmin, self.vmax)))
 
     # -- geometry ----------------------------------------------------------------------
     def sizeHint(self) -> QSize:
@@ -105,9 +155,11 @@ class LedLayoutView(QWidget):
             return -1
         k = self._image.width() / t.width()
         x, y = (pos.x() - t.x()) * k, (pos.y() - t.y()) * k
-        hit = np.nonzero((x >= self._px) & (x < self._px + self._cell)
-                         & (y >= self._py) & (y < self._py + self._cell))[0]
-        return int(hit[0]) if hit.size else -1
+        col, row = int(np.floor(x)), int(np.floor(y))
+        h, w = self._labels.shape
+        if not (0 <= row < h and 0 <= col < w):
+            return -1
+        return int(self._labels[row, col])
 
     def led_center(self, index: int) -> QPoint:
         """Widget position of an LED's centre (for tests and highlights)."""
@@ -131,7 +183,13 @@ class LedLayoutView(QWidget):
         if self.title:
             p.setPen(QColor(230, 230, 230))
             p.drawText(QRect(0, 0, self.width(), 18), Qt.AlignmentFlag.AlignCenter, self.title)
-        p.drawImage(self._target(), self._image)
+        t = self._target()
+        p.drawImage(t, self._image)
+        k = t.width() / self._image.width()
+        p.setPen(QColor(150, 200, 255))
+        for name, (bx, by) in self._boards.items():
+            p.drawText(QRect(int(t.x() + bx * k) - 60, int(t.y() + by * k) - 10, 120, 20),
+                       Qt.AlignmentFlag.AlignCenter, name)
         if self.hover_index >= 0:
             c = self.led_center(self.hover_index)
             t = self._target()

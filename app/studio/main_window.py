@@ -35,6 +35,7 @@ from app.studio.workers import WorkerPool
 from widgets.step_list import StepList
 
 log = logging.getLogger("lumistage.studio")
+LOGGERS = ("lumistage", "pipeline")  # the studio's and the pipeline's loggers
 
 
 def build_panels(ctx: StudioContext) -> dict[Step, Panel]:
@@ -71,10 +72,12 @@ class MainWindow(QMainWindow):
                 self._log_handlers.append(file_handler())
             except OSError as exc:
                 log.warning("no log file: %s", exc)
-        root = logging.getLogger("lumistage")
-        root.setLevel(logging.INFO)
-        for h in self._log_handlers:
-            root.addHandler(h)
+        for name in LOGGERS:
+            logger = logging.getLogger(name)
+            logger.setLevel(logging.INFO)
+            logger.propagate = False  # the panel and the file have it; no copy on the terminal
+            for h in self._log_handlers:
+                logger.addHandler(h)
 
         # header: session and the last error
         self.session_label = QLabel()
@@ -272,9 +275,12 @@ class MainWindow(QMainWindow):
         self.settings.sync()
         if self._hooks:
             self.sink.uninstall()
-        root = logging.getLogger("lumistage")
+        for name in LOGGERS:
+            logger = logging.getLogger(name)
+            logger.propagate = True
+            for h in self._log_handlers:
+                logger.removeHandler(h)
         for h in self._log_handlers:
-            root.removeHandler(h)
             if h is not self.log_panel.handler:
                 h.close()
         super().closeEvent(event)

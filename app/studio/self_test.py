@@ -66,7 +66,8 @@ def wait_for(predicate: Callable[[], bool], timeout_s: float) -> bool:
 
 
 class ClickThrough:
-    def __init__(self, window, out: Path) -> None:
+    def __init__(self, window, out: Path, heart: Heartbeat) -> None:
+        self.heart = heart
         self.w = window
         self.out = out
         self.results: list[tuple[str, bool, str]] = []
@@ -80,13 +81,28 @@ class ClickThrough:
         self.w.grab().save(str(path))
         return path
 
+    def click(self, button) -> Callable[[], None]:
+        def press() -> None:
+            if not button.isEnabled():
+                raise RuntimeError(f"the {button.text()!r} button is disabled")
+            button.click()
+        return press
+
     def step(self, step: Step, name: str, action: Callable[[], None], timeout_s: float,
              done: Callable[[], bool] | None = None) -> bool:
         """Press a button, wait for the step to be done (or to need attention), report."""
         self.w.show_step(step)
+        pump(200)  # the panel switch and the last screenshot are not part of this step
         errors_before = len(self.w.sink.history)
         t0 = time.monotonic()
-        action()
+        stall0 = self.heart.worst_ms
+        self.heart.worst_ms = 0
+        try:
+            action()
+        except RuntimeError as exc:
+            self.results.append((name, False, str(exc)))
+            print(f"FAIL {name}: {exc}", flush=True)
+            return False
         finished = done or (lambda: self.w.state.step_state(step) in (StepState.DONE, StepState.ATTENTION)
                             and not self.w.pool.busy())
         ok_wait = wait_for(lambda: finished() and not self.w.pool.busy(), timeout_s)
@@ -98,8 +114,11 @@ class ClickThrough:
             why = errors[-1].message
         elif not ok_wait:
             why = f"did not finish within {timeout_s:.0f} s ({state.value}: {note})"
-        self.results.append((name, ok, f"{why} [{time.monotonic() - t0:.1f} s]"))
-        print(f"{'ok  ' if ok else 'FAIL'} {name}: {why} [{time.monotonic() - t0:.1f} s]", flush=True)
+        stall = self.heart.worst_ms
+        self.heart.worst_ms = max(stall0, stall)
+        took = f"[{time.monotonic() - t0:.1f} s, longest GUI stall {stall} ms]"
+        self.results.append((name, ok, f"{why} {took}"))
+        print(f"{'ok  ' if ok else 'FAIL'} {name}: {why} {took}", flush=True)
         return ok
 
 
@@ -127,7 +146,7 @@ def run_self_test(out_dir: str) -> int:
     window.show()
     heart = Heartbeat()
     heart.start()
-    ct = ClickThrough(window, out)
+    ct = ClickThrough(window, out, heart)
     p = window.panels
     st = window.state
     try:
@@ -137,19 +156,19 @@ def run_self_test(out_dir: str) -> int:
         ct.screenshot(Step.CALIBRATE)
         if ct.step(Step.PATTERNS, "load the shipped model mini-16", lambda: p[Step.PATTERNS].load("mini-16"),
                    60, lambda: st.model is not None):
-            ct.step(Step.PATTERNS, "upload and verify the patterns", p[Step.PATTERNS].upload_button.click, 60)
+            ct.step(Step.PATTERNS, "upload and verify the patterns", ct.click(p[Step.PATTERNS].upload_button), 60)
         ct.screenshot(Step.PATTERNS)
         cap = p[Step.CAPTURE]
         cap.set_session_folder(out / "sessions" / "self-test")
         cap.binning.setValue(4)
         if st.model is not None:
-            ct.step(Step.CAPTURE, "preview one photograph", cap.preview_button.click, 120,
+            ct.step(Step.CAPTURE, "preview one photograph", ct.click(cap.preview_button), 120,
                     lambda: cap.preview.image is not None)
-            ct.step(Step.CAPTURE, "capture a small session", cap.start_button.click, 300)
+            ct.step(Step.CAPTURE, "capture a small session", ct.click(cap.start_button), 300)
         ct.screenshot(Step.CAPTURE)
         rec = p[Step.RECONSTRUCT]
         if st.session_folder is not None and st.step_state(Step.CAPTURE) == StepState.DONE:
-            ct.step(Step.RECONSTRUCT, "reconstruct the maps", rec.start_button.click, 600)
+            ct.step(Step.RECONSTRUCT, "reconstruct the maps", ct.click(rec.start_button), 600)
         ct.screenshot(Step.RECONSTRUCT)
         pre = p[Step.PREVIEW]
         if st.maps_folder is not None:
@@ -159,7 +178,7 @@ def run_self_test(out_dir: str) -> int:
             ct.screenshot(Step.PREVIEW, "-maps")
             pre.tabs.setCurrentIndex(2)
             if pre.truth is not None:
-                ct.step(Step.PREVIEW, "compare with the ground truth", pre.compare_button.click, 120,
+                ct.step(Step.PREVIEW, "compare with the ground truth", ct.click(pre.compare_button), 120,
                         lambda: getattr(pre, "last_metrics", None) is not None)
             ct.screenshot(Step.PREVIEW, "-compare")
             pre.tabs.setCurrentIndex(0)
@@ -167,7 +186,7 @@ def run_self_test(out_dir: str) -> int:
             ct.screenshot(Step.PREVIEW)
         exp = p[Step.EXPORT]
         if st.maps_folder is not None and exp.format_combo.count():
-            ct.step(Step.EXPORT, "export", exp.export_button.click, 120)
+            ct.step(Step.EXPORT, "export", ct.click(exp.export_button), 120)
         ct.screenshot(Step.EXPORT)
     finally:
         worst = heart.stop()

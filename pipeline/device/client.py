@@ -183,7 +183,7 @@ class LedControllerClient:
             if not self._closed:
                 self._closed = True
                 try:
-                    self._serial.close()
+                    _close_port(self._serial)
                 except Exception as exc:  # closing a vanished device must not hide the first error
                     log.debug("closing %s: %s", self.url, exc)
 
@@ -277,3 +277,15 @@ class LedControllerClient:
             raise DeviceError(f"LED controller at {self.url} refused {command.name}: "
                               f"{p.describe_error(code, detail)}")
         return None
+
+
+def _close_port(port: SerialBase) -> None:
+    """Close a pyserial port. pyserial 3.5's ``socket://`` close() leaks the socket when the peer
+    has gone (its shutdown() raises first) and then sleeps 0.3 s; close that socket directly."""
+    sock = getattr(port, "_socket", None)
+    if sock is None:
+        port.close()
+        return
+    port._socket = None  # type: ignore[attr-defined]
+    port.is_open = False
+    sock.close()

@@ -14,7 +14,6 @@ import select
 import socket
 import threading
 import time
-import tty
 from typing import TYPE_CHECKING
 
 from pipeline.device.protocol import MAX_PAYLOAD
@@ -28,6 +27,7 @@ log = logging.getLogger(__name__)
 
 POLL_S = 0.02  # how often the device thread wakes up when the line is idle
 WRITE_TIMEOUT_S = 1.0  # a host that reads nothing for this long loses the rest of a reply
+HAVE_PTY = hasattr(os, "openpty") and os.name == "posix"
 
 
 class VirtualControllerHandle:
@@ -106,6 +106,8 @@ class _PtyTransport(_Transport):
     """The device owns a pty master; the host opens the slave path like a serial port."""
 
     def __init__(self, controller: VirtualLedController) -> None:
+        import tty  # POSIX only; serve_controller falls back to TCP elsewhere
+
         super().__init__(controller)
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)  # no echo, no line discipline: a clean 8-bit line
@@ -190,9 +192,15 @@ class _TcpTransport(_Transport):
 
 def serve_controller(controller: VirtualLedController, port: int | None = None,
                      host: str = "127.0.0.1") -> VirtualControllerHandle:
-    """Run ``controller`` on a thread: over a pty (``port`` None) or TCP (``port`` 0 picks a free one)."""
+    """Run ``controller`` on a thread: over a pty (``port`` None) or TCP (``port`` 0 picks a free one).
+
+    Where there are no ptys (Windows), ``port`` None serves on a free loopback TCP port instead.
+    """
     transport: _Transport
-    transport = _PtyTransport(controller) if port is None else _TcpTransport(controller, port, host)
+    if port is None and HAVE_PTY:
+        transport = _PtyTransport(controller)
+    else:
+        transport = _TcpTransport(controller, port or 0, host)
     transport.start()
     return VirtualControllerHandle(controller, transport.url, transport)
 

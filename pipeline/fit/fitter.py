@@ -226,6 +226,13 @@ def _post_flags(flags: torch.Tensor, geo: PointGeometry, terms: Terms, frame: to
     cos_o = torch.sum(n * geo.wo, dim=-1)
     grazing = (n[:, 2] < GRAZING_COS) | (cos_o < GRAZING_COS)
     flags[grazing & ~skipped] |= int(FitFlags.GRAZING)
+    # the lobe's peak falls between LEDs: only its tail is seen, which trades ρs against α
+    hl = torch.bmm(frame, geo.h)
+    wz = torch.bmm(frame[:, 2:3], geo.wi).squeeze(1)
+    s = hl[:, 0] ** 2 / (ax * ax).unsqueeze(-1) + hl[:, 1] ** 2 / (ay * ay).unsqueeze(-1) + hl[:, 2] ** 2
+    seen = (geo.led_factor > 0) & (wz > 0) & (hl[:, 2] > 0)
+    s_min = torch.where(seen, s, torch.full_like(s, float("inf"))).amin(dim=-1)
+    flags[(s_min > 2.0) & ~nospec & ~skipped] |= int(FitFlags.LOBE_UNDERSAMPLED)
     lo, hi = settings.alpha_min * 1.001, settings.alpha_max * 0.999
     at_bound = (torch.minimum(ax, ay) <= lo) | (torch.maximum(ax, ay) >= hi)
     flags[at_bound & ~nospec & ~skipped] |= int(FitFlags.ALPHA_AT_BOUND)

@@ -28,8 +28,8 @@ class LmSettings:
     alpha_max: float = 0.6
     normal_z_min: float = 0.02  # the normal stays in the upper hemisphere (θ <= 88.9°)
     max_iterations: int = 60
-    ftol: float = 1e-6  # converged when an accepted step lowers the cost by less than this
-    xtol: float = 1e-5  # ... or moves every parameter by less than this
+    ftol: float = 1e-5  # converged when an accepted step lowers the cost by less than this (relative)
+    xtol: float = 1e-4  # ... or moves every parameter by less than this (rad, ln α)
     lambda_init: float = 1e-2
     lambda_max: float = 1e8
     max_rotation: float = 0.35  # rad per step

@@ -86,7 +86,7 @@ def quantize_uint8(patterns: torch.Tensor) -> torch.Tensor:
 class Decoder(nn.Module):
     """11 FC layers; BN before every FC but the first; leaky ReLU after every FC but the last."""
 
-    def __init__(self, arch: LdaeArchitecture) -> None:
+    def __init__(self, arch: LdaeArchitecture, generator: torch.Generator | None = None) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         width_in = arch.num_patterns
@@ -94,7 +94,7 @@ class Decoder(nn.Module):
             if i > 0:
                 layers.append(nn.BatchNorm1d(width_in))
             fc = nn.Linear(width_in, width)
-            nn.init.xavier_uniform_(fc.weight)
+            nn.init.xavier_uniform_(fc.weight, generator=generator)
             nn.init.zeros_(fc.bias)
             layers.append(fc)
             if i < len(arch.widths) - 1:
@@ -122,7 +122,7 @@ class LdaeNet(nn.Module):
         self.patterns = nn.Parameter(initial_patterns(arch.num_patterns, arch.num_leds, gen))
         m = torch.zeros(arch.num_leds) if mean is None else mean.detach().float().reshape(-1)
         self.register_buffer("mean", m.clone())
-        self.decoder = Decoder(arch)
+        self.decoder = Decoder(arch, gen)
 
     def effective_patterns(self, quantize: bool) -> torch.Tensor:
         return quantize_ste(self.patterns) if quantize else self.patterns

@@ -198,6 +198,7 @@ class CapturePanel(Panel):
         self.cancel_button.clicked.connect(self.cancel)
         self.state.device_changed.connect(lambda _c: self._drop_camera_if_stale())
         self.state.rig_changed.connect(lambda _r: self._drop_camera())
+        self.state.model_changed.connect(lambda _m: self._buttons())
         self._buttons()
 
     @staticmethod
@@ -231,6 +232,12 @@ class CapturePanel(Panel):
         resumable = self.session is not None and not self.session.complete
         self.resume_button.setEnabled(paused or (ready and not running and resumable))
         self.cancel_button.setEnabled(running)
+        if not running:
+            needs = [what for ok, what in ((self.state.client is not None, "connect the LED controller (step 1)"),
+                                           (self.state.model is not None, "load a model (step 3)")) if not ok]
+            self.progress.end("before capturing: " + " and ".join(needs) if needs else
+                              ("ready: Preview, then Start capture" if self.session is None
+                               else self.progress.format()))
 
     # -- camera ------------------------------------------------------------------------
     def _drop_camera(self) -> None:

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from PySide6.QtWidgets import (
     QComboBox,
+    QDoubleSpinBox,
     QGridLayout,
     QHBoxLayout,
     QLabel,
@@ -23,6 +24,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from app.studio.errors import ErrorReport
 from app.studio.panels.base import Panel
 from app.studio.parts import has_part, need_attr
 from app.studio.session_state import Step, StepState
@@ -139,6 +141,73 @@ class PreviewPanel(Panel):
             return
         self.relight_message.setVisible(False)
         self.relight_layout.addWidget(self.relight, 1)
+        self.relight_layout.addLayout(self._relight_controls())
+        self.relight.gl_error.connect(lambda msg: self.ctx.sink.report_message(
+            ErrorReport("The relight viewport", msg)))
+        self.relight.light_moved.connect(lambda *_p: self._relight_readout())
+        self.relight.view_changed.connect(lambda *_p: self._relight_readout())
+
+    def _relight_controls(self) -> QHBoxLayout:
+        self.light_kind = QComboBox()
+        self.light_kind.addItem("point light", "point")
+        self.light_kind.addItem("disk light", "disk")
+        self.light_kind.setToolTip("A point light, or a Lambertian disk facing the sample centre")
+        self.radius = QDoubleSpinBox()
+        self.radius.setRange(1.0, 500.0)
+        self.radius.setValue(40.0)
+        self.radius.setSuffix(" mm")
+        self.radius.setToolTip("Disk light radius")
+        self.power = QDoubleSpinBox()
+        self.power.setRange(0.0, 1e9)
+        self.power.setDecimals(0)
+        self.power.setSingleStep(1000)
+        self.power.setSpecialValueText("auto")
+        self.power.setToolTip("Light power in lumitexel units (auto: a rig LED's power scaled to the "
+                              "light's distance)")
+        self.exposure = QDoubleSpinBox()
+        self.exposure.setRange(-12.0, 12.0)
+        self.exposure.setSingleStep(0.5)
+        self.exposure.setSuffix(" stops")
+        self.exposure.setToolTip("Display exposure (radiance x 2^stops before sRGB)")
+        reset = QPushButton("Reset view")
+        reset.setToolTip("Look from the rig camera's position")
+        self.relight_info = QLabel("")
+        row = QHBoxLayout()
+        for label, w in (("light", self.light_kind), ("radius", self.radius), ("power", self.power),
+                         ("exposure", self.exposure)):
+            row.addWidget(QLabel(label))
+            row.addWidget(w)
+        row.addWidget(reset)
+        row.addWidget(self.relight_info, 1)
+        self.light_kind.currentIndexChanged.connect(lambda _i: self._apply_light())
+        self.radius.valueChanged.connect(lambda _v: self._apply_light())
+        self.power.valueChanged.connect(lambda _v: self._apply_light())
+        self.exposure.valueChanged.connect(lambda v: self.relight.set_exposure(v))
+        reset.clicked.connect(lambda: self.relight.set_view((0.0, -200.0, 200.0)))
+        self.radius.setEnabled(False)
+        return row
+
+    def _apply_light(self) -> None:
+        v = self.relight
+        light = v.light()
+        pos = light.position if hasattr(light, "position") else light.center
+        power = self.power.value() or None
+        disk = self.light_kind.currentData() == "disk"
+        self.radius.setEnabled(disk)
+        try:
+            if disk:
+                v.set_disk_light(pos, self.radius.value(), power)
+            else:
+                v.set_point_light(pos, power)
+        except Exception as exc:
+            self.ctx.sink.report(exc, "The relight viewport")
+
+    def _relight_readout(self) -> None:
+        light = self.relight.light()
+        pos = light.position if hasattr(light, "position") else light.center
+        view = self.relight.view_position()
+        self.relight_info.setText(f"light at ({pos[0]:.0f}, {pos[1]:.0f}, {pos[2]:.0f}) mm · view from "
+                                  f"({view[0]:.0f}, {view[1]:.0f}, {view[2]:.0f}) mm")
 
     def open_maps(self, folder: Path) -> None:
         self.state.set_maps(Path(folder))
@@ -158,6 +227,7 @@ class PreviewPanel(Panel):
         if self.relight is not None:
             try:
                 self.relight.set_maps(self.maps)
+                self._relight_readout()
             except Exception as exc:
                 self.ctx.sink.report(exc, "The relight viewport")
         self.truth = self._find_truth(Path(folder))

@@ -1,0 +1,74 @@
+"""``lumistage capture`` end to end, including a capture process killed mid-session and resumed."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from app.cli.main import main
+from pipeline.acquisition.session import Session
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_capture_cli_with_model_then_resume_is_a_no_op(tmp_path, capsys):
+    out = tmp_path / "s"
+    assert main(["capture", "--model", "mini-16", "--camera", "virtual:woven-fabric", "--binning", "8",
+                 "--out", str(out)]) == 0
+    session = Session.open(out)
+    assert session.complete and session.num_images == 16
+    assert session.manifest["model"]["sha256"] and session.manifest["camera"]["sample"] == "woven-fabric"
+    stamps = [r["timestamp_utc"] for r in session.manifest["images"]]
+    assert main(["capture", "--resume", "--out", str(out)]) == 0
+    assert [r["timestamp_utc"] for r in Session.open(out).manifest["images"]] == stamps
+    assert main(["capture", "--model", "mini-16", "--out", str(out)]) == 1
+    assert "already holds a session" in capsys.readouterr().err
+
+
+def test_capture_cli_needs_a_model_or_olat(tmp_path, capsys):
+    assert main(["capture", "--out", str(tmp_path / "x")]) == 1
+    assert "--model" in capsys.readouterr().err
+    assert main(["capture", "--model", "mini-16", "--camera", "webcam", "--out", str(tmp_path / "y")]) == 1
+    assert "virtual[:SAMPLE]" in capsys.readouterr().err
+
+
+def test_killed_capture_resumes_without_redoing_images(tmp_path):
+    out = tmp_path / "s"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli.main", "capture", "--model", "mini-16",
+                             "--binning", "8", "--realtime", "--exposure", "0.15", "--out", str(out)],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    manifest = out / "manifest.json"
+    deadline = time.monotonic() + 60
+    done = 0
+    while time.monotonic() < deadline and proc.poll() is None:
+        if manifest.exists():
+            try:
+                done = len(json.loads(manifest.read_text())["images"])
+            except (json.JSONDecodeError, OSError):
+                pytest_fail = "manifest was caught half-written"
+                raise AssertionError(pytest_fail) from None
+            if done >= 3:
+                break
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.stderr.read().decode()
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(10)
+    killed = Session.open(out)
+    before = {r["index"]: r["sha256"] for r in killed.manifest["images"]}
+    assert 3 <= len(before) < 16 and not killed.complete
+    assert killed.verify(repair=False) == []
+    assert main(["capture", "--resume", "--out", str(out)]) == 0
+    final = Session.open(out)
+    assert final.complete and final.verify(repair=False) == []
+    after = {r["index"]: r["sha256"] for r in final.manifest["images"]}
+    assert all(after[k] == v for k, v in before.items())
+    stack = final.image_stack()
+    assert stack.shape[0] == 16 and np.isfinite(stack).all()
