@@ -20,6 +20,7 @@ decoded and fitted chunk by chunk. Every finished chunk is saved atomically unde
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -180,7 +181,8 @@ def _rig_with_power(rig: Any, power: np.ndarray | None) -> Any:
     if power is None:
         return rig
     if power.shape != (rig.num_leds,):
-        raise LumistageError(f"calibration has {power.size} LED powers for {rig.num_leds} LEDs of rig {rig.name!r}")
+        raise LumistageError(f"calibration has {power.size} LED powers for {rig.num_leds} LEDs of rig "
+                             f"{rig.name!r}")
     from pipeline.rig import rig_from_dict
 
     src = json.loads(json.dumps(rig.source))
@@ -217,7 +219,8 @@ class _Plan:
                                       "is missing: the session does not say which model made its patterns")
             self.model = load_model(info["path"], capture_rig).to(device)
             if info.get("sha256") and info["sha256"] != self.model.sha256:
-                raise LumistageError(f"{session.folder}: the session was captured with another version of model "
+                raise LumistageError(f"{session.folder}: the session was captured with another version of "
+                                     "model "
                                      f"{info['path']} (weights SHA-256 differs)")
             patterns = session.patterns()
             if not np.array_equal(patterns, self.model.patterns_uint8()):
@@ -295,7 +298,8 @@ def reconstruct_steps(
     session = Session.open(session_folder)
     if session.missing():
         raise LumistageError(f"{session.folder}: session is incomplete ({len(session.missing())} of "
-                             f"{session.num_images} images missing); finish it with lumistage capture --resume")
+                             f"{session.num_images} images missing); finish it with "
+                             "lumistage capture --resume")
     if chunk_pixels < 1:
         raise LumistageError(f"chunk size must be >= 1 pixel, got {chunk_pixels}")
     out = Path(out_folder)
@@ -307,10 +311,8 @@ def reconstruct_steps(
              "chunk_pixels": int(chunk_pixels), "pixels": int(plan.pixels.size)}
     if partial.exists():
         old = None
-        try:
+        with contextlib.suppress(LumistageError):
             old = _read_json(partial / "state.json")
-        except LumistageError:
-            pass
         if not resume or old != state:
             shutil.rmtree(partial)
     partial.mkdir(parents=True, exist_ok=True)
@@ -322,7 +324,8 @@ def reconstruct_steps(
     results: list[dict[str, np.ndarray] | None] = [
         _load_chunk(f, min(total, s + chunk_pixels) - s) if f.exists() else None
         for f, s in zip(chunk_files, starts, strict=True)]
-    done = sum(min(total, s + chunk_pixels) - s for s, r in zip(starts, results, strict=True) if r is not None)
+    done = sum(min(total, s + chunk_pixels) - s
+               for s, r in zip(starts, results, strict=True) if r is not None)
     if done:
         yield ReconstructEvent(done, total, f"resuming: {done} of {total} pixels already fitted", "fit")
     meas = None
@@ -388,7 +391,8 @@ def _assemble(plan: _Plan, fits: dict[str, np.ndarray], seconds: float, device: 
             "session_kind": plan.kind,
             "rig": {"name": info["rig"]["name"], "hash": info["rig"]["hash"]},
             "fit_rig": plan.fit_rig.name,
-            "model": None if plan.model is None else {"path": str(plan.model.path), "sha256": plan.model.sha256},
+            "model": None if plan.model is None else {"path": str(plan.model.path),
+                                                      "sha256": plan.model.sha256},
             "calibration": plan.calibration.source,
             "pixels_fitted": int(plan.pixels.size),
             "texel_to_pixel": "nearest camera pixel to the texel centre",
@@ -409,7 +413,8 @@ def reconstruct_session(
     resolution: int | None = None,
 ) -> Path:
     """Interface G: reconstruct a session into a maps folder and return its path."""
-    for event in reconstruct_steps(session_folder, out_folder, device, chunk_pixels, cancel, resume, resolution):
+    steps = reconstruct_steps(session_folder, out_folder, device, chunk_pixels, cancel, resume, resolution)
+    for event in steps:
         if progress is not None:
             progress(event.done, event.total)
     return Path(out_folder)

@@ -84,10 +84,11 @@ def test_axis_from_angle_inverts_axis_angle_on_tilted_normals() -> None:
 
 
 def test_specular_split_and_srgb() -> None:
-    rho_s = np.array([[[0.2, 0.5, 0.1], [0.0, 0.0, 0.0], [0.9, 0.9, 0.9]]])
+    rho_s = np.array([[[0.2, 0.5, 0.1], [0.0, 0.0, 0.0], [0.9, 0.9, 0.9], [2.0, 1.0, 0.5]]])
     k, c = gltf_specular(rho_s)
-    assert np.allclose(k[..., None] * c, rho_s)
-    assert np.all(c <= 1) and np.allclose(k, [[0.5, 0.0, 0.9]])
+    assert np.allclose(k[..., None] * c, rho_s)  # F0 = 0.04 k c = 0.04 rho_s
+    assert np.allclose(k, [[0.5, 0.0, 0.9, 1.0]]) and np.all(k <= 1)  # F90 = k <= 1
+    assert np.all(c[0, :3] <= 1) and np.allclose(c[0, 3], [2.0, 1.0, 0.5])
     x = np.linspace(0, 1, 101)
     assert np.allclose(srgb_to_linear(linear_to_srgb(x)), x, atol=1e-12)
     assert linear_to_srgb(np.array(0.5)) == pytest.approx(0.7353569830524495)
@@ -189,7 +190,11 @@ def test_gltf_textures_encode_the_maps(tmp_path: Path) -> None:
     assert np.allclose(normal, maps.normal, atol=1e-4)  # +Y = image up: OpenGL
     spec = read_png(tmp_path / "s_specular.png")
     assert spec.shape[-1] == 4
-    assert np.allclose(spec[..., 3, None] * srgb_to_linear(spec[..., :3]), maps.rho_s, atol=3e-4)
+    factor = json.loads((tmp_path / "s.gltf").read_text())["materials"][0]["extensions"][
+        "KHR_materials_specular"]["specularColorFactor"]
+    assert factor[0] >= 1 and len(set(factor)) == 1
+    assert np.allclose(spec[..., 3, None] * factor[0] * srgb_to_linear(spec[..., :3]), maps.rho_s,
+                       atol=3e-4 * factor[0])
 
 
 def test_gltf_passes_the_khronos_validator_when_installed(tmp_path: Path) -> None:
@@ -303,3 +308,28 @@ def test_bad_inputs_name_the_file_and_field(tmp_path: Path) -> None:
     bad.write_text("{not json")
     with pytest.raises(FileFormatError, match=r"bad\.gltf: JSON"):
         load_gltf_maps(bad)
+
+
+def test_unmeasured_texels_are_masked_out(tmp_path: Path) -> None:
+    """A mask (texels with no measurement) becomes glTF alphaMode MASK and a mask map."""
+    from dataclasses import replace
+
+    from pipeline.export.gltf import load_gltf_maps
+    from pipeline.export.textures import load_texture_set
+
+    maps = varied_maps()
+    mask = np.ones(maps.shape, bool)
+    mask[:3, :5] = False
+    holed = replace(maps, mask=mask)
+    export_maps(holed, "gltf", tmp_path / "h.gltf")
+    mat = json.loads((tmp_path / "h.gltf").read_text())["materials"][0]
+    assert mat["alphaMode"] == "MASK" and mat["alphaCutoff"] == 0.5
+    base = read_png(tmp_path / "h_base_color.png")
+    assert base.shape[-1] == 4 and np.array_equal(base[..., 3] > 0.5, mask)
+    assert np.array_equal(load_gltf_maps(tmp_path / "h.gltf").mask, mask)
+    export_maps(maps, "gltf", tmp_path / "full.gltf")  # no mask: opaque, RGB
+    assert "alphaMode" not in json.loads((tmp_path / "full.gltf").read_text())["materials"][0]
+    manifest = export_maps(holed, "textures", tmp_path / "tex")
+    assert json.loads(manifest.read_text())["maps"]["mask"]["exr"]["file"] == "mask.exr"
+    for source in ("exr", "png"):
+        assert np.array_equal(load_texture_set(tmp_path / "tex", source).mask, mask)

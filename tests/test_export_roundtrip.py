@@ -50,13 +50,23 @@ def test_eight_bit_png_costs_more_than_sixteen(tmp_path: Path, maps) -> None:
     assert errs[16] < errs[8] / 4 and errs[8] < 0.05, errs
 
 
-def test_what_gltf_cannot_represent_shows_in_the_roundtrip(tmp_path: Path, maps) -> None:
-    """ρs above 1 is clipped by KHR_materials_specular (specular ≤ 1): the check reports it."""
+def test_specular_above_one_keeps_f0_in_gltf_and_loses_only_f90(tmp_path: Path, maps) -> None:
+    """ρs > 1 (reconstructions reach 2): F0 survives through specularColorFactor > 1; F90 is
+    capped at 1, so glTF's own BRDF drifts further from Lumistage's than for ρs ≤ 1."""
     bright = replace(maps, rho_s=maps.rho_s * 3.0)
     export_maps(bright, "gltf", tmp_path / "b.glb")
-    err = measure_export(bright, "gltf", tmp_path / "b.glb")["roundtrip"]
-    assert err["rel_rmse"] > 0.05, err
-    # the same material in MaterialX (float textures) survives
+    err = measure_export(bright, "gltf", tmp_path / "b.glb")
+    assert err["roundtrip"]["rel_rmse"] < PNG16_RMSE, err
+    export_maps(maps, "gltf", tmp_path / "m.glb")
+    plain = measure_export(maps, "gltf", tmp_path / "m.glb")
+    assert err["target"]["rel_rmse"] > 1.5 * plain["target"]["rel_rmse"], (err, plain)
+
+
+def test_what_gltf_cannot_represent_shows_in_the_roundtrip(tmp_path: Path, maps) -> None:
+    """ρd above 1 is clipped (base colour ≤ 1): the check reports it; MaterialX keeps it."""
+    bright = replace(maps, rho_d=maps.rho_d * 3.0)
+    export_maps(bright, "gltf", tmp_path / "b.glb")
+    assert measure_export(bright, "gltf", tmp_path / "b.glb")["roundtrip"]["rel_rmse"] > 0.05
     export_maps(bright, "mtlx", tmp_path / "b.mtlx")
     assert measure_export(bright, "mtlx", tmp_path / "b.mtlx")["roundtrip"]["rel_rmse"] < EXACT
 

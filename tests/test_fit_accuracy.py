@@ -10,13 +10,24 @@ from pipeline.fit.metrics import parameter_errors, summary
 from pipeline.fit.synthetic import synthetic_set
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread: on this shared 2-core machine more threads only contend."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
-def gt_clean(gt_rig):  # noqa: ANN001, ANN201
+def gt_clean(gt_rig):
     data = synthetic_set(gt_rig, 160, seed=11)
     return data, fit_lumitexels(gt_rig, data.lumitexels, data.positions)
 
 
-def test_noise_free_targets_kang2018_gt(gt_clean) -> None:  # noqa: ANN001
+def test_noise_free_targets_kang2018_gt(gt_clean) -> None:
     data, result = gt_clean
     s = summary(parameter_errors(data.truth, result.arrays()), data.truth["rho_s"], data.visible)
     assert s["median_normal_deg"] <= 0.5
@@ -26,7 +37,7 @@ def test_noise_free_targets_kang2018_gt(gt_clean) -> None:  # noqa: ANN001
     assert np.median(result.residual[data.visible]) < 1e-3
 
 
-def test_every_point_is_finite_and_flagged_consistently(gt_clean) -> None:  # noqa: ANN001
+def test_every_point_is_finite_and_flagged_consistently(gt_clean) -> None:
     data, r = gt_clean
     for name, a in r.arrays().items():
         assert np.all(np.isfinite(a)), name
@@ -41,7 +52,7 @@ def test_every_point_is_finite_and_flagged_consistently(gt_clean) -> None:  # no
     assert np.all(r.rho_d[dark] == 0)
 
 
-def test_one_percent_noise_kang2018_gt(gt_rig) -> None:  # noqa: ANN001
+def test_one_percent_noise_kang2018_gt(gt_rig) -> None:
     data = synthetic_set(gt_rig, 160, seed=12, noise=0.01)
     r = fit_lumitexels(gt_rig, data.lumitexels, data.positions)
     s = summary(parameter_errors(data.truth, r.arrays()), data.truth["rho_s"], data.visible)
@@ -53,7 +64,7 @@ def test_one_percent_noise_kang2018_gt(gt_rig) -> None:  # noqa: ANN001
     assert 0.005 < np.median(r.residual[data.visible]) < 0.02
 
 
-def test_mini_rig_noise_free(mini_rig) -> None:  # noqa: ANN001
+def test_mini_rig_noise_free(mini_rig) -> None:
     data = synthetic_set(mini_rig, 200, seed=13)
     r = fit_lumitexels(mini_rig, data.lumitexels, data.positions)
     s = summary(parameter_errors(data.truth, r.arrays()), data.truth["rho_s"], data.visible)

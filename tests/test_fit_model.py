@@ -18,7 +18,7 @@ from pipeline.lumitexel import RigTensors, render_lumitexels
 from pipeline.synthesis import sample_parameters
 
 
-def _params(rig, n: int, seed: int = 0):  # noqa: ANN001, ANN202
+def _params(rig, n: int, seed: int = 0):
     return sample_parameters(n, rig.sample_region, torch.Generator().manual_seed(seed),
                              dtype=torch.float64)
 
@@ -35,7 +35,7 @@ def test_model_equals_renderer(rig_name: str, request: pytest.FixtureRequest) ->
     assert torch.allclose(ours, ref, rtol=1e-7, atol=1e-9 * float(ref.abs().max()))
 
 
-def test_analytic_jacobian_matches_autograd(mini_rig) -> None:  # noqa: ANN001
+def test_analytic_jacobian_matches_autograd(mini_rig) -> None:
     rt = RigTensors.from_rig(mini_rig, dtype=torch.float64)
     p = _params(mini_rig, 24, seed=3)
     geo = point_geometry(rt, p.position)
@@ -58,7 +58,7 @@ def test_analytic_jacobian_matches_autograd(mini_rig) -> None:  # noqa: ANN001
         assert torch.allclose(jac[:, k], jvp, atol=1e-6 * scale), k
 
 
-def test_numpy_reference_model_matches(mini_rig) -> None:  # noqa: ANN001
+def test_numpy_reference_model_matches(mini_rig) -> None:
     rt = RigTensors.from_rig(mini_rig, dtype=torch.float64)
     p = _params(mini_rig, 8, seed=5)
     geo = point_geometry(rt, p.position)
@@ -102,7 +102,7 @@ def test_nnls2_matches_scipy(seed: int) -> None:
     if seed % 3 == 0:
         a[:, 1] = a[:, 0] * 2.0 + 1e-9 * rng.normal(size=12)  # (nearly) collinear columns
     y = rng.normal(size=12)
-    ref, ref_res = nnls(a, y)
+    _ref, ref_res = nnls(a, y)
     t = torch.as_tensor
     x1, x2 = nnls2(t(a[:, 0] @ a[:, 0]), t(a[:, 0] @ a[:, 1]), t(a[:, 1] @ a[:, 1]), t(a[:, 0] @ y),
                    t(a[:, 1] @ y))

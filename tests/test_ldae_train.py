@@ -18,7 +18,7 @@ TINY = [16, 16, 16, 16, 16, 16, 32, 32, 32, 32]
 
 def tiny_config(**kw) -> TrainConfig:
     base = dict(rig="mini", num_patterns=4, steps=40, lr=1e-3, lr_final=1e-4, batch_size=20,
-                hidden_widths=TINY, validation_size=200, mean_samples=400, pca_samples=600,
+                hidden_widths=TINY, validation_size=200, mean_samples=400, pca_samples=600, bn_samples=200,
                 report_every=10, validate_every=20, checkpoint_every=20, device="cpu")
     base.update(kw)
     return TrainConfig(**base)

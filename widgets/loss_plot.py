@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import numpy as np
 import pyqtgraph as pg
 from PySide6.QtWidgets import QVBoxLayout, QWidget
@@ -10,7 +12,8 @@ from PySide6.QtWidgets import QVBoxLayout, QWidget
 class LossPlot(QWidget):
     """Append points as training reports them; ``series`` holds what is drawn."""
 
-    COLOURS = {"train": (90, 170, 255), "validation": (255, 150, 60)}
+    COLOURS: ClassVar[dict[str, tuple[int, int, int]]] = {"train": (90, 170, 255),
+                                                          "validation": (255, 150, 60)}
 
     def __init__(self, parent: QWidget | None = None, title: str = "L_auto") -> None:
         super().__init__(parent)

@@ -9,7 +9,7 @@ only one of the two, the other is derived (8-bit = round(255 clip(v))) or reused
 from __future__ import annotations
 
 import numpy as np
-from PySide6.QtCore import Qt
+from PySide6.QtCore import Qt, QTimer
 from PySide6.QtWidgets import (
     QButtonGroup,
     QGridLayout,
@@ -32,8 +32,13 @@ def quantize8(patterns: np.ndarray) -> np.ndarray:
 class PatternGallery(QWidget):
     """A scrollable grid: one row per pattern, one column per pattern set."""
 
+    ROWS_PER_BATCH = 3
+
     def __init__(self, parent: QWidget | None = None, thumb_width: int = 220) -> None:
         super().__init__(parent)
+        self._generation = 0
+        self._rows = 0
+        self._scale = 1.0
         self.thumb_width = thumb_width
         self.rig = None
         self.columns: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -91,32 +96,55 @@ class PatternGallery(QWidget):
             if item.widget() is not None:
                 item.widget().deleteLater()
         self.views = {}
+        self._generation += 1
         if not self.columns:
             self.status.setText("no patterns loaded")
             return
-        scale = self.thumb_width / max(float(np.ptp(self.rig.layout[:, 0])), 1.0)
+        self._scale = self.thumb_width / max(float(np.ptp(self.rig.layout[:, 0])), 1.0)
         for col, name in enumerate(self.columns):
             head = QLabel(f"<b>{name}</b>")
             head.setAlignment(Qt.AlignmentFlag.AlignCenter)
             self.grid.addWidget(head, 0, col + 1)
-        rows = max(f.shape[0] for f, _ in self.columns.values())
-        for k in range(rows):
+        self._rows = max(f.shape[0] for f, _ in self.columns.values())
+        self._add_rows(0, self._generation)
+
+    def _add_rows(self, start: int, generation: int) -> None:
+        """Build a few rows per turn of the event loop, so a large set never stalls the GUI."""
+        if generation != self._generation:
+            return  # a newer set of patterns replaced this one
+        stop = min(self._rows, start + self.ROWS_PER_BATCH)
+        for k in range(start, stop):
             self.grid.addWidget(QLabel(f"#{k + 1}"), k + 1, 0)
             for col, (name, (f, _u8)) in enumerate(self.columns.items()):
                 if k >= f.shape[0]:
                     continue
-                view = LedLayoutView(self.rig, parent=self.grid_host, scale=scale)
+                view = LedLayoutView(self.rig, parent=self.grid_host, scale=self._scale)
                 view.setMinimumSize(self.thumb_width, int(self.thumb_width * 0.93))
                 self.views[(name, k)] = view
                 self.grid.addWidget(view, k + 1, col + 1)
-        self._refresh()
+                self._show(name, k)
+        if stop < self._rows:
+            QTimer.singleShot(0, lambda: self._add_rows(stop, generation))
+        else:
+            self._update_status()
 
-    def _refresh(self) -> None:
-        for (name, k), view in self.views.items():
-            f, u8 = self.columns[name]
-            values = u8[k] / 255.0 if self.eight_bit else np.clip(f[k], 0.0, 1.0)
-            view.set_values(values, 0.0, 1.0)
+    @property
+    def complete(self) -> bool:
+        """Every pattern has its view (they are built a few rows at a time)."""
+        return sum(f.shape[0] for f, _ in self.columns.values()) == len(self.views)
+
+    def _show(self, name: str, k: int) -> None:
+        f, u8 = self.columns[name]
+        values = u8[k] / 255.0 if self.eight_bit else np.clip(f[k], 0.0, 1.0)
+        self.views[(name, k)].set_values(values, 0.0, 1.0)
+
+    def _update_status(self) -> None:
         if self.columns:
             n = {name: f.shape[0] for name, (f, _) in self.columns.items()}
             kind = "8-bit" if self.eight_bit else "float"
             self.status.setText(", ".join(f"{name}: {v}" for name, v in n.items()) + f" — {kind}")
+
+    def _refresh(self) -> None:
+        for name, k in self.views:
+            self._show(name, k)
+        self._update_status()

@@ -64,6 +64,18 @@ def config_from_args(args: argparse.Namespace):
     return cfg
 
 
+def _interrupt_on_term() -> None:
+    """SIGTERM (and SIGINT, which background jobs ignore) raise KeyboardInterrupt, so that
+    the trainer writes its checkpoint before the process ends."""
+    import signal
+
+    def handler(signum, frame):  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
 def run(args: argparse.Namespace) -> int:
     import sys
     import time
@@ -75,9 +87,10 @@ def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = config_from_args(args)
+    _interrupt_on_term()
     t0 = time.perf_counter()
     last = None
-    for event in train(args.out, cfg, resume=args.resume, export_to=args.export):
+    for event in train(args.out, cfg, resume=args.resume, export_to=args.export, steps=args.steps):
         last = event
         if event.kind == "validation" or (event.kind == "progress" and not args.quiet):
             print(event.message, flush=True)

@@ -109,8 +109,14 @@ class MainWindow(QMainWindow):
         self.step_list = StepList([s.value for s in STEPS])
         self.stack = QStackedWidget()
         self.panels = build_panels(self.ctx)
-        for step in STEPS:
-            self.stack.addWidget(self.panels[step])
+        for i, step in enumerate(STEPS):
+            panel = self.panels[step]
+            self.stack.addWidget(panel)
+            if i + 1 < len(STEPS):
+                nxt = STEPS[i + 1]
+                panel.next_button.setText(f"Next: {i + 2}. {nxt.value} ▸")
+                panel.next_button.setVisible(True)
+                panel.next_button.clicked.connect(lambda _c=False, s=nxt: self.show_step(s))
         self.step_list.step_selected.connect(self._select_index)
         split = QSplitter()
         split.addWidget(self.step_list)
@@ -129,6 +135,7 @@ class MainWindow(QMainWindow):
                          | QDockWidget.DockWidgetFeature.DockWidgetFloatable)
         self.addDockWidget(Qt.DockWidgetArea.BottomDockWidgetArea, dock)
         self.log_dock = dock
+        self.resizeDocks([dock], [150], Qt.Orientation.Vertical)
 
         self.state.step_changed.connect(self._step_changed)
         self.state.session_changed.connect(lambda _f: self._update_session())

@@ -19,11 +19,20 @@ from pathlib import Path
 
 from PySide6.QtCore import QElapsedTimer, QEventLoop, QTimer
 
-from app.studio.session_state import STEPS, Step, StepState
+from app.studio.session_state import Step, StepState
+
+STEP_NAMES = ("connect to the virtual rig", "load the shipped model mini-16",
+              "upload and verify the patterns", "preview one photograph", "capture a small session",
+              "reconstruct the maps",
+              "compare with the ground truth", "export")
 
 
 class Heartbeat:
-    """A 10 ms timer on the GUI thread; the longest gap between ticks is the longest stall."""
+    """A 10 ms timer on the GUI thread; the longest gap between ticks is the longest stall.
+
+    It also keeps the GUI thread's own CPU time between ticks (``busy_ms``): a long gap with
+    little CPU means the thread waited (other processes, the GIL), not that it worked.
+    """
 
     def __init__(self, interval_ms: int = 10) -> None:
         self.clock = QElapsedTimer()
@@ -31,19 +40,25 @@ class Heartbeat:
         self.timer.setInterval(interval_ms)
         self.timer.timeout.connect(self._tick)
         self.last = 0
+        self.last_cpu = 0.0
         self.worst_ms = 0
+        self.worst_busy_ms = 0
         self.interval = interval_ms
 
     def start(self) -> None:
         self.clock.start()
         self.last = 0
+        self.last_cpu = time.thread_time()
         self.worst_ms = 0
+        self.worst_busy_ms = 0
         self.timer.start()
 
     def _tick(self) -> None:
         now = self.clock.elapsed()
+        cpu = time.thread_time()
         self.worst_ms = max(self.worst_ms, now - self.last - self.interval)
-        self.last = now
+        self.worst_busy_ms = max(self.worst_busy_ms, round((cpu - self.last_cpu) * 1000))
+        self.last, self.last_cpu = now, cpu
 
     def stop(self) -> int:
         self.timer.stop()
@@ -95,8 +110,8 @@ class ClickThrough:
         pump(200)  # the panel switch and the last screenshot are not part of this step
         errors_before = len(self.w.sink.history)
         t0 = time.monotonic()
-        stall0 = self.heart.worst_ms
-        self.heart.worst_ms = 0
+        stall0, busy0 = self.heart.worst_ms, self.heart.worst_busy_ms
+        self.heart.worst_ms = self.heart.worst_busy_ms = 0
         try:
             action()
         except RuntimeError as exc:
@@ -114,15 +129,16 @@ class ClickThrough:
             why = errors[-1].message
         elif not ok_wait:
             why = f"did not finish within {timeout_s:.0f} s ({state.value}: {note})"
-        stall = self.heart.worst_ms
+        stall, busy = self.heart.worst_ms, self.heart.worst_busy_ms
         self.heart.worst_ms = max(stall0, stall)
-        took = f"[{time.monotonic() - t0:.1f} s, longest GUI stall {stall} ms]"
+        self.heart.worst_busy_ms = max(busy0, busy)
+        took = f"[{time.monotonic() - t0:.1f} s; GUI thread: longest stall {stall} ms, longest busy {busy} ms]"
         self.results.append((name, ok, f"{why} {took}"))
         print(f"{'ok  ' if ok else 'FAIL'} {name}: {why} {took}", flush=True)
         return ok
 
 
-def run_self_test(out_dir: str) -> int:
+def run_self_test(out_dir: str, binning: int = 4) -> int:
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
     os.environ["LUMISTAGE_SETTINGS"] = str(out / "settings.ini")
@@ -156,11 +172,12 @@ def run_self_test(out_dir: str) -> int:
         ct.screenshot(Step.CALIBRATE)
         if ct.step(Step.PATTERNS, "load the shipped model mini-16", lambda: p[Step.PATTERNS].load("mini-16"),
                    60, lambda: st.model is not None):
-            ct.step(Step.PATTERNS, "upload and verify the patterns", ct.click(p[Step.PATTERNS].upload_button), 60)
+            ct.step(Step.PATTERNS, "upload and verify the patterns",
+                    ct.click(p[Step.PATTERNS].upload_button), 60)
         ct.screenshot(Step.PATTERNS)
         cap = p[Step.CAPTURE]
         cap.set_session_folder(out / "sessions" / "self-test")
-        cap.binning.setValue(4)
+        cap.binning.setValue(binning)
         if st.model is not None:
             ct.step(Step.CAPTURE, "preview one photograph", ct.click(cap.preview_button), 120,
                     lambda: cap.preview.image is not None)
@@ -190,13 +207,14 @@ def run_self_test(out_dir: str) -> int:
         ct.screenshot(Step.EXPORT)
     finally:
         worst = heart.stop()
+        worst_busy = heart.worst_busy_ms
         window.close()
         app.processEvents()
-    print(f"longest GUI-thread stall: {worst} ms (heartbeat every {heart.interval} ms)")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"GUI thread (heartbeat every {heart.interval} ms): longest stall {worst} ms, longest busy "
+          f"stretch {worst_busy} ms of its own CPU; machine load {load:.1f} on {os.cpu_count()} cores")
     missing = [name for name, ok, _ in ct.results if not ok]
-    expected = {"connect to the virtual rig", "load the shipped model mini-16", "upload and verify the patterns",
-                "preview one photograph", "capture a small session", "reconstruct the maps",
-                "compare with the ground truth", "export"}
+    expected = set(STEP_NAMES)
     skipped = sorted(expected - {name for name, _, _ in ct.results})
     for name in skipped:
         print(f"SKIP {name}: an earlier step did not finish", flush=True)

@@ -22,10 +22,10 @@ from pipeline.errors import LumistageError
 class BoardSpec:
     """A ChArUco board: squares (columns x rows), square and marker side in mm, ArUco dictionary."""
 
-    columns: int = 7
-    rows: int = 5
-    square_mm: float = 16.0
-    marker_mm: float = 12.0
+    columns: int = 9
+    rows: int = 7
+    square_mm: float = 12.0
+    marker_mm: float = 9.0
     dictionary: str = "DICT_4X4_50"
 
     @property
@@ -51,7 +51,7 @@ def tilted_pose(spec: BoardSpec, tilt_x_deg: float, tilt_y_deg: float, lift_mm: 
     """The plane pose rotated about the board centre by tilts about world x and y, then lifted."""
     import cv2
 
-    R0, t0 = spec.plane_pose()
+    R0, _ = spec.plane_pose()
     w, h = spec.size_mm
     centre_b = np.array([w / 2, h / 2, 0.0])
     Rx, _ = cv2.Rodrigues(np.array([np.radians(tilt_x_deg), 0.0, 0.0]))
@@ -172,6 +172,5 @@ def standard_views(spec: BoardSpec) -> list[tuple[np.ndarray, np.ndarray]]:
     """The board poses the virtual rig photographs: tilts up to 35 degrees, shifted towards the corners."""
     tilts = [(30, 0), (-30, 0), (0, 30), (0, -30), (22, 22), (-22, 22), (22, -22), (-22, -22),
              (35, 12), (-12, -35), (12, 35), (-35, -12)]
-    shifts = [(-22, 18), (22, -18), (22, 18), (-22, -18)]
-    return [tilted_pose(spec, tx, ty, lift_mm=8 + 4 * (k % 3), shift_mm=shifts[k % 4])
-            for k, (tx, ty) in enumerate(tilts)]
+    return [tilted_pose(spec, tx, ty, lift_mm=8 + 4 * (k % 3),
+                        shift_mm=(6 * (k % 3 - 1), 5 * (k % 2 * 2 - 1))) for k, (tx, ty) in enumerate(tilts)]

@@ -6,8 +6,8 @@ GGX α (not squared) along the tangent t (αx) and along b = n × t (αy), Schli
 * glTF 2.0 metal-rough with KHR_materials_anisotropy: roughness r is defined by α = r²;
   the extension raises α along its direction to mix(r², 1, s²) and keeps r² across it. So
   r = sqrt(min α), s = sqrt((max α - min α) / (1 - min α)) and the direction is the axis of
-  the larger α. ρs goes to KHR_materials_specular: specular = max(ρs) scales F0 and F90,
-  specularColor = ρs / max(ρs) colours F0 (F0 = 0.04 · specularColor · specular).
+  the larger α. ρs goes to KHR_materials_specular: specular k = min(max ρs, 1) scales F0 and
+  F90, specularColor c = ρs / k colours F0 (F0 = min(0.04 c, 1) k = 0.04 ρs).
 * MaterialX standard_surface: roughness_anisotropy gives αx = r² / sqrt(1 - a),
   αy = r² sqrt(1 - a), so r = (αmax αmin)^(1/4), a = 1 - αmin / αmax (clamped there to 0.98),
   and specular_rotation (a fraction of 360°) turns the geometric tangent onto the axis of the
@@ -99,12 +99,14 @@ def gltf_alphas(roughness: np.ndarray, strength: np.ndarray) -> tuple[np.ndarray
 
 
 def gltf_specular(rho_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(specular factor k (H, W) in [0, 1], specular colour c (H, W, 3) in [0, 1]): k c = ρs.
+    """(specular k (H, W) in [0, 1], F0 colour c (H, W, 3) ≥ 0) with k c = ρs.
 
-    Exact for ρs ≤ 1; a larger ρs is clipped to 1 (documented in docs/export.md).
+    KHR_materials_specular: F0 = min(0.04 c, 1) k, F90 = k. So F0 matches Lumistage's
+    0.04 ρs exactly for ρs up to 25 (c may exceed 1: the file carries it as
+    specularColorFactor times the texture); F90 is k = min(max ρs, 1) instead of ρs per channel.
     """
-    rs = np.clip(np.asarray(rho_s, dtype=np.float64), 0.0, 1.0)
-    k = np.max(rs, axis=-1)
+    rs = np.clip(np.asarray(rho_s, dtype=np.float64), 0.0, 1.0 / F0_DIELECTRIC)
+    k = np.minimum(np.max(rs, axis=-1), 1.0)
     c = np.where(k[..., None] > _EPS, rs / np.maximum(k[..., None], _EPS), 1.0)
     return k, c
 

@@ -7,11 +7,13 @@ the normal texture is an OpenGL (+Y) normal map and the anisotropy directions ar
 sample's (x, y). UV (0, 0) is the top-left texel (row 0 = the back edge, max y).
 
 Material (docs/export.md has the derivation and the error of each step):
-    baseColorTexture          ρd, sRGB (clipped to 1)
+    baseColorTexture          ρd, sRGB (clipped to 1); A = the maps' mask with alphaMode MASK
+                              when some texels hold no measurement
     metallicRoughnessTexture  G = roughness = sqrt(min α), B = metallic = 0 (metallicFactor 0)
     normalTexture             (n + 1) / 2
     KHR_materials_anisotropy  RG = direction of the larger α, B = strength (strength factor 1)
-    KHR_materials_specular    A = specular = max ρs, RGB (sRGB) = specular colour ρs / max ρs
+    KHR_materials_specular    A = specular k = min(max ρs, 1), RGB (sRGB) = specular colour
+                              c = ρs / k over specularColorFactor S = max(1, max c)
 
 ``.gltf`` writes the JSON, a ``.bin`` and PNGs beside it; ``.glb`` one self-contained file.
 """
@@ -46,20 +48,30 @@ _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 _GLB_MAGIC, _GLB_JSON, _GLB_BIN = 0x46546C67, 0x4E4F534A, 0x004E4942
 
 
-def gltf_textures(maps: SvbrdfMaps) -> dict[str, np.ndarray]:
-    """The five texture images as [0, 1] arrays (already sRGB-encoded where glTF says so)."""
+def gltf_textures(maps: SvbrdfMaps) -> tuple[dict[str, np.ndarray], float]:
+    """The five texture images as [0, 1] arrays (sRGB-encoded where glTF says so), and the
+    specularColorFactor S (≥ 1) that scales the specular colour texture back to c = ρs / k."""
     axis, a_major, a_minor = major_axis(maps.normal, maps.tangent, maps.alpha_x, maps.alpha_y)
     rough, strength = gltf_roughness_anisotropy(a_major, a_minor)
     phi = axis_angle(axis)
     k, colour = gltf_specular(maps.rho_s)
+    scale = float(max(1.0, np.max(colour)))
     ones = np.ones_like(rough)
-    return {
-        "base_color": linear_to_srgb(maps.rho_d),
+    base = linear_to_srgb(maps.rho_d)
+    if has_holes(maps):  # unmeasured texels become transparent (alphaMode MASK)
+        base = np.concatenate([base, maps.mask[..., None].astype(np.float64)], axis=-1)  # type: ignore[index]
+    images = {
+        "base_color": base,
         "metallic_roughness": np.stack([ones, rough, np.zeros_like(rough)], axis=-1),
         "normal": (np.asarray(maps.normal, dtype=np.float64) + 1) / 2,
         "anisotropy": np.stack([(np.cos(phi) + 1) / 2, (np.sin(phi) + 1) / 2, strength], axis=-1),
-        "specular": np.concatenate([linear_to_srgb(colour), k[..., None]], axis=-1),
+        "specular": np.concatenate([linear_to_srgb(colour / scale), k[..., None]], axis=-1),
     }
+    return images, scale
+
+
+def has_holes(maps: SvbrdfMaps) -> bool:
+    return maps.mask is not None and not bool(np.all(maps.mask))
 
 
 def _quad(extent_mm: tuple[float, float, float, float]) -> dict[str, np.ndarray]:
@@ -111,7 +123,8 @@ def build_gltf(maps: SvbrdfMaps, name: str, png_bits: int = 16, embed_images: bo
                       "componentType": _USHORT, "count": int(idx.size), "type": "SCALAR",
                       "min": [int(idx.min())], "max": [int(idx.max())]})
 
-    pngs = {t: encode_png(img, png_bits) for t, img in gltf_textures(maps).items()}
+    textures, colour_scale = gltf_textures(maps)
+    pngs = {t: encode_png(img, png_bits) for t, img in textures.items()}
     images: list[dict[str, Any]] = []
     for t in TEXTURES:
         if embed_images:
@@ -129,12 +142,13 @@ def build_gltf(maps: SvbrdfMaps, name: str, png_bits: int = 16, embed_images: bo
             "metallicRoughnessTexture": {"index": tex["metallic_roughness"]},
         },
         "normalTexture": {"index": tex["normal"], "scale": 1.0},
+        **({"alphaMode": "MASK", "alphaCutoff": 0.5} if has_holes(maps) else {}),
         "extensions": {
             "KHR_materials_anisotropy": {"anisotropyStrength": 1.0, "anisotropyRotation": 0.0,
                                          "anisotropyTexture": {"index": tex["anisotropy"]}},
             "KHR_materials_specular": {"specularFactor": 1.0,
                                        "specularTexture": {"index": tex["specular"]},
-                                       "specularColorFactor": [1.0, 1.0, 1.0],
+                                       "specularColorFactor": [colour_scale] * 3,
                                        "specularColorTexture": {"index": tex["specular"]}},
         },
         "extras": {"lumistage": {
@@ -264,8 +278,11 @@ def load_gltf_maps(path: str | Path) -> SvbrdfMaps:
     def tex(info: dict[str, Any]) -> np.ndarray:
         return _image(doc, path, buffer, int(info["index"]))
 
-    base = srgb_to_linear(tex(pbr["baseColorTexture"])[..., :3]) * np.asarray(
-        pbr.get("baseColorFactor", [1, 1, 1, 1])[:3])
+    base_rgba = tex(pbr["baseColorTexture"])
+    base = srgb_to_linear(base_rgba[..., :3]) * np.asarray(pbr.get("baseColorFactor", [1, 1, 1, 1])[:3])
+    mask = None
+    if mat.get("alphaMode") == "MASK" and base_rgba.shape[-1] == 4:
+        mask = base_rgba[..., 3] >= float(mat.get("alphaCutoff", 0.5))
     rough = tex(pbr["metallicRoughnessTexture"])[..., 1] * float(pbr.get("roughnessFactor", 1.0))
     n = tex(mat["normalTexture"])[..., :3] * 2 - 1
     n[..., :2] *= float(mat["normalTexture"].get("scale", 1.0))
@@ -283,6 +300,7 @@ def load_gltf_maps(path: str | Path) -> SvbrdfMaps:
                       tangent=axis_from_angle(phi, n).astype(np.float32),
                       alpha_x=a_t.astype(np.float32), alpha_y=a_b.astype(np.float32),
                       rho_d=base.astype(np.float32), rho_s=(k[..., None] * colour).astype(np.float32),
-                      extent_mm=tuple(float(v) for v in extent))  # type: ignore[arg-type]
+                      extent_mm=tuple(float(v) for v in extent),  # type: ignore[arg-type]
+                      mask=mask)
     maps.validate(str(path))
     return maps

@@ -2,8 +2,8 @@
 
 * ``shade_gltf``: glTF 2.0 Appendix B dielectric (metallic 0) with KHR_materials_specular and
   KHR_materials_anisotropy exactly as their specifications write it: anisotropic GGX D,
-  height-correlated Smith V, F = Schlick with F0 = min(0.04 c, 1) k and F90 = k, and the
-  diffuse weighted by 1 - k max(F).
+  height-correlated Smith V, fr = Schlick with f0 = min(0.04 c, 1), the lobe k fr D V and the
+  diffuse weighted by 1 - k max(fr) (so F0 = f0 k, F90 = k).
 * ``shade_mtlx_lobes``: the two lobes of a MaterialX standard_surface dielectric with no coat:
   the GGX specular with the exact dielectric Fresnel of IOR 1.5 times the tint (specular_color)
   and height-correlated Smith, plus the Lambertian base. Its layering (the base scaled by

@@ -9,6 +9,7 @@ what each file means (format ``lumistage-texture-set`` version 1, docs/export.md
     tangent.exr|png       unit tangent (direction of αx), same space and encoding as the normal
     alpha.exr             R = αx, G = αy: GGX α, not squared
     roughness.exr|png     R = sqrt(αx), G = sqrt(αy): "perceptual" roughness, α = roughness²
+    mask.exr|png          1 where a texel holds a measurement (only when the maps have a mask)
 
 PNGs hold linear data except the two colours (sRGB). The JSON is written last, so a folder
 with a textures.json is complete.
@@ -89,18 +90,26 @@ def export_texture_set(maps: SvbrdfMaps, folder: str | Path, png_bits: int = 16)
     spec_scale = float(max(1.0, np.max(maps.rho_s)))
     exrs = {"base_color": maps.rho_d, "specular_color": maps.rho_s, "normal": maps.normal,
             "tangent": maps.tangent, "alpha": alpha, "roughness": rough}
+    entries = _entries(spec_scale)
+    if maps.mask is not None:
+        exrs["mask"] = maps.mask.astype(np.float32)
+        entries["mask"] = {"meaning": "1 where the texel holds a measured point, 0 elsewhere",
+                           "channels": "Y", "exr": {"file": "mask.exr", "colour_space": "raw"},
+                           "png": {"file": "mask.png", "colour_space": "linear"}}
     for name, arr in exrs.items():
         write_exr(folder / f"{name}.exr", arr)
     pngs = {"base_color": linear_to_srgb(maps.rho_d),
             "specular_color": linear_to_srgb(maps.rho_s / spec_scale),
             "normal": (maps.normal + 1) / 2, "tangent": (maps.tangent + 1) / 2,
             "roughness": np.clip(rough, 0.0, 1.0)}
+    if maps.mask is not None:
+        pngs["mask"] = maps.mask.astype(np.float64)
     for name, arr in pngs.items():
         write_png(folder / f"{name}.png", arr, png_bits)
     h, w = maps.shape
     doc = {"format": TEXTURE_SET_FORMAT, "version": TEXTURE_SET_VERSION, "size": [w, h],
            "extent_mm": list(maps.extent_mm), "png_bits": png_bits, "conventions": CONVENTIONS,
-           "maps": _entries(spec_scale), "source": maps.metadata.get("source", {})}
+           "maps": entries, "source": maps.metadata.get("source", {})}
     manifest = folder / MANIFEST
     write_bytes_atomic(manifest, (json.dumps(doc, indent=2) + "\n").encode("utf-8"))
     return manifest
@@ -164,9 +173,14 @@ def load_texture_set(folder: str | Path, source: str = "exr") -> SvbrdfMaps:
         alpha = png("roughness") ** 2
     else:
         raise LumistageError(f"texture set source must be 'exr' or 'png', got {source!r}")
+    mask = None
+    if "mask" in doc["maps"]:
+        mask_file = _file(folder, doc, "mask", "exr" if source == "exr" else "png")
+        mask = (read_exr(mask_file) if source == "exr" else read_png(mask_file)) > 0.5
     maps = SvbrdfMaps(normal=normal.astype(np.float32), tangent=tangent.astype(np.float32),
                       alpha_x=alpha[..., 0].astype(np.float32), alpha_y=alpha[..., 1].astype(np.float32),
                       rho_d=rho_d.astype(np.float32), rho_s=rho_s.astype(np.float32),
-                      extent_mm=tuple(float(v) for v in doc["extent_mm"]))  # type: ignore[arg-type]
+                      extent_mm=tuple(float(v) for v in doc["extent_mm"]),  # type: ignore[arg-type]
+                      mask=mask)
     maps.validate(str(folder))
     return maps

@@ -32,6 +32,7 @@ class TrainConfig:
     validation_size: int = 10_000
     validation_seed: int = VALIDATION_SEED
     mean_samples: int = 20_000
+    bn_samples: int = 10_000  # lumitexels for the exact BN statistics before each validation
     distribution: str = "anisotropic"
     encoder: str = "learned"  # "learned" or "pca" (fixed PCA patterns, Sec. 8.2)
     pca_samples: int = 50_000

@@ -96,6 +96,38 @@ def build_net(rig: Rig, config: TrainConfig, device: torch.device) -> LdaeNet:
 
 
 @torch.no_grad()
+def recalibrate_batch_norm(net: LdaeNet, rig: Rig, config: TrainConfig, seed: int,
+                           batch_size: int = 500) -> None:
+    """Replace the BN running statistics by exact averages over fresh training batches.
+
+    The running averages (momentum 0.1) over mini-batches of 50 heavy-tailed lumitexels
+    are noisy enough to make eval-mode L_auto jump by 2x between validations; the exact
+    population statistics ("precise BN") remove that. Training itself uses batch
+    statistics, so this never changes the optimisation.
+    """
+    bns = [m for m in net.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+    batches = -(-config.bn_samples // batch_size)
+    if not bns or batches <= 0:
+        return
+    batch_size = min(batch_size, config.bn_samples)
+    stream = LumitexelStream(rig, batch_size, seed=seed, device=net.mean.device,
+                             distribution=config.distribution)
+    gen = torch.Generator().manual_seed(seed + 1)
+    was_training = net.training
+    momenta = [bn.momentum for bn in bns]
+    for bn in bns:
+        bn.reset_running_stats()
+        bn.momentum = None  # cumulative average
+    net.train()
+    for _ in range(batches):
+        _, x = stream.next_batch()
+        net(x, quantize=config.quantize_in_loop, kappa=config.noise_in_loop, generator=gen)
+    for bn, m in zip(bns, momenta, strict=True):
+        bn.momentum = m
+    net.train(was_training)
+
+
+@torch.no_grad()
 def validation_l_auto(net: LdaeNet, data: torch.Tensor, quantize: bool, batch: int = 2000) -> float:
     was_training = net.training
     net.eval()
@@ -126,8 +158,8 @@ def _read_metrics(path: Path, up_to_step: int) -> list[dict[str, Any]]:
     return rows
 
 
-def prepare_run(run: Path, config: TrainConfig, resume: bool) -> TrainConfig:
-    """Create or reopen a run folder; on resume the stored config wins (steps may grow)."""
+def prepare_run(run: Path, config: TrainConfig, resume: bool, steps: int | None = None) -> TrainConfig:
+    """Create or reopen a run folder; on resume the stored config wins, except ``steps``."""
     cfg_path = run / "config.json"
     if (run / "checkpoint" / "state.json").exists() or cfg_path.exists():
         if not resume:
@@ -140,8 +172,11 @@ def prepare_run(run: Path, config: TrainConfig, resume: bool) -> TrainConfig:
             raise LumistageError(f"{run}: this run trains rig {stored.rig!r} with "
                                  f"{stored.num_patterns} patterns, not {config.rig!r} with "
                                  f"{config.num_patterns}")
-        stored.steps = max(stored.steps, config.steps)
+        if steps is not None:
+            stored.steps = steps
         config = stored
+    if steps is not None:
+        config.steps = steps
     config.validate()
     run.mkdir(parents=True, exist_ok=True)
     atomic_write_json(cfg_path, config.to_json())
@@ -155,10 +190,15 @@ def train(
     export_to: list[str | Path] | None = None,
     cancel: Callable[[], bool] | None = None,
     rig: Rig | None = None,
+    steps: int | None = None,
 ) -> Iterator[TrainEvent]:
-    """Train (or resume) a run; yields events. ``export_to`` folders get each best model."""
+    """Train (or resume) a run; yields events. ``export_to`` folders get each best model.
+
+    ``steps`` sets the total number of iterations, also of a resumed run (whose stored
+    configuration otherwise wins); the learning-rate drop moves with it.
+    """
     run = Path(run_folder)
-    config = prepare_run(run, config, resume)
+    config = prepare_run(run, config, resume, steps)
     rig = rig if rig is not None else load_rig(config.rig)
     device = resolve_device(config.device)
     net = build_net(rig, config, device)
@@ -172,6 +212,9 @@ def train(
     ckpt_dir = run / "checkpoint"
     if (ckpt_dir / "state.json").exists():
         state = load_checkpoint(ckpt_dir, net, optimizer, rig)
+        if state["step"] > config.steps:
+            raise LumistageError(f"{run}: the checkpoint is at step {state['step']}, past --steps "
+                                 f"{config.steps}")
         step, best = state["step"], state["best_val_l_auto_uint8"]
         stream.generator.set_state(state["stream_state"])
         noise_gen.set_state(state["noise_state"])
@@ -226,6 +269,7 @@ def train(
                 window_loss, window_auto, window_n = 0.0, 0.0, 0
                 yield event
             if step % config.validate_every == 0 or step == config.steps:
+                recalibrate_batch_norm(net, rig, config, seed=config.seed + 10_000 + step)
                 v_float = validation_l_auto(net, val, quantize=False)
                 v_uint8 = validation_l_auto(net, val, quantize=True)
                 is_best = v_uint8 < best

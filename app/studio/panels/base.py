@@ -5,14 +5,14 @@ from __future__ import annotations
 import time
 
 from PySide6.QtCore import Qt
-from PySide6.QtWidgets import QFrame, QLabel, QProgressBar, QVBoxLayout, QWidget
+from PySide6.QtWidgets import QFrame, QHBoxLayout, QLabel, QProgressBar, QPushButton, QVBoxLayout, QWidget
 
 from app.studio.context import StudioContext
 from app.studio.session_state import Step, StepState
 
 
 def format_eta(seconds: float) -> str:
-    seconds = max(0, int(round(seconds)))
+    seconds = max(0, round(seconds))
     if seconds >= 3600:
         return f"{seconds // 3600} h {seconds % 3600 // 60:02d} min"
     if seconds >= 60:
@@ -75,8 +75,14 @@ class Panel(QWidget):
         self.notice.setVisible(False)
         self.notice.setFrameShape(QFrame.Shape.StyledPanel)
         self.body = QVBoxLayout()
+        self.next_button = QPushButton("")
+        self.next_button.setVisible(False)
+        self.next_button.setToolTip("Go to the next step")
+        top = QHBoxLayout()
+        top.addWidget(heading, 1)
+        top.addWidget(self.next_button)
         layout = QVBoxLayout(self)
-        layout.addWidget(heading)
+        layout.addLayout(top)
         layout.addWidget(self.hint)
         layout.addWidget(self.notice)
         layout.addLayout(self.body, 1)

@@ -91,15 +91,25 @@ class CalibratePanel(Panel):
         self._check_available()
 
     def _check_available(self) -> None:
-        if not has_part("pipeline.calibration") or not any(
-                has_part(f"pipeline.calibration.{m}") for m in ("model", "run", "camera")):
+        if not has_part("pipeline.calibration.model"):
             self.show_notice("Calibration is not available in this build: pipeline.calibration is "
                              "missing. Captures use the rig file's nominal camera, colour and LED power.",
                              "missing")
-            for run, _r, _a in self.rows.values():
-                run.setEnabled(False)
             self.load_button.setEnabled(False)
-            self.mark(StepState.NOT_STARTED, "not available in this build")
+        runner = self._runner()
+        for run, _r, _a in self.rows.values():
+            run.setEnabled(runner is not None)
+            if runner is None:
+                run.setToolTip("Running calibrations from the studio is not available in this build "
+                               "(no pipeline.calibration.run); use lumistage calibrate, then Load")
+
+    @staticmethod
+    def _runner():
+        if has_part("pipeline.calibration.run"):
+            import pipeline.calibration.run as run
+
+            return getattr(run, "run_calibration", None)
+        return None
 
     def _browse(self) -> None:
         path, _ = QFileDialog.getOpenFileName(self, "calibration.json", "", "Calibration (*.json)")
@@ -111,17 +121,85 @@ class CalibratePanel(Panel):
 
         try:
             cal = need_attr("pipeline.calibration.model", "Calibration", "Calibration").load(path)
+            if self.state.rig is not None:
+                cal.check_rig(self.state.rig, path)
         except Exception as exc:
             self.ctx.sink.report(exc, "Loading the calibration")
+            self.mark(StepState.ATTENTION, "the calibration could not be used")
             return
         self.calibration = cal
-        self.state.set_calibration(path)
+        self.state.set_calibration(Path(path))
         self.path_label.setText(str(path))
+        self.show_results(cal)
         self.details.setPlainText(Path(path).read_text(encoding="utf-8")[:20000])
-        self.mark(StepState.DONE, Path(path).name)
+        self.mark(StepState.DONE, f"{Path(path).name}, {age_text(parse_utc(cal.updated_utc))}")
+
+    def show_results(self, cal) -> None:
+        """One line per calibration: its result and its age."""
+        when = parse_utc(getattr(cal, "updated_utc", ""))
+
+        def row(kind: str, text: str, info: dict, done: bool) -> None:
+            _run, result, age = self.rows[kind]
+            result.setText(text if done else "not calibrated (nominal values)")
+            stamp = parse_utc(str(info.get("updated_utc", ""))) if info else None
+            age.setText(age_text(stamp or when) if done else "never")
+
+        rms = cal.camera_info.get("rms_px")
+        row("camera", f"reprojection error {rms:.3f} px over {cal.camera_info.get('views', '?')} views"
+            if isinstance(rms, float) else "camera calibrated", cal.camera_info, cal.camera is not None)
+        m = cal.color_matrix
+        swatch = self._colour_swatches(m)
+        row("color", "matrix " + "; ".join(" ".join(f"{v:.3f}" for v in r) for r in m) + swatch,
+            cal.color_info, bool(cal.color_info))
+        row("albedo", f"albedo scale {cal.albedo_scale:.4f}", cal.albedo_info, bool(cal.albedo_info))
+        if cal.led_power is not None:
+            p = cal.led_power
+            row("leds", f"relative LED power {p.min():.3f} .. {p.max():.3f} (mean {p.mean():.3f}) over "
+                f"{p.size} LEDs", cal.led_info, True)
+        else:
+            row("leds", "", {}, False)
+
+    @staticmethod
+    def _colour_swatches(matrix) -> str:
+        """ColorChecker patches before and after the correction, as small HTML swatches."""
+        try:
+            from pipeline.acquisition.samples import colorchecker_reference
+        except ImportError:
+            return ""
+        import numpy as np
+
+        ref = np.asarray(colorchecker_reference(), dtype=float).reshape(-1, 3)[:6]
+        try:
+            seen = ref @ np.linalg.inv(matrix).T  # what the camera saw before correction
+        except np.linalg.LinAlgError:
+            return ""
+
+        def cell(rgb) -> str:
+            from widgets._qimage import linear_to_srgb8
+
+            r, g, b = (int(x) for x in linear_to_srgb8(np.asarray(rgb)))
+            return f'<span style="background-color: rgb({r},{g},{b})">&nbsp;&nbsp;&nbsp;&nbsp;</span>'
+
+        before = "".join(cell(c) for c in seen)
+        after = "".join(cell(c) for c in ref)
+        return f"<br>before {before} &nbsp; after {after}"
 
     def run_calibration(self, kind: str) -> None:
-        from app.studio.errors import ErrorReport
+        runner = self._runner()
+        if runner is None:
+            from app.studio.errors import ErrorReport
 
-        self.ctx.sink.report_message(ErrorReport(
-            "Calibrate", f"running the {kind} calibration from the studio is not available in this build"))
+            self.ctx.sink.report_message(ErrorReport(
+                "Calibrate", f"running the {kind} calibration from the studio is not available in this "
+                "build (no pipeline.calibration.run); run lumistage calibrate and load its calibration.json"))
+            return
+
+
+def parse_utc(text: str) -> dt.datetime | None:
+    if not text:
+        return None
+    try:
+        when = dt.datetime.fromisoformat(text.replace("Z", "+00:00"))
+    except ValueError:
+        return None
+    return when if when.tzinfo else when.replace(tzinfo=dt.UTC)

@@ -32,8 +32,8 @@ from PySide6.QtWidgets import (
 from app.studio.panels.base import Panel, ProgressWithEta
 from app.studio.parts import need_attr
 from app.studio.session_state import Step, StepState
-from widgets.image_canvas import ImageCanvas
 from widgets._qimage import linear_to_srgb8, rgb_to_qimage
+from widgets.image_canvas import ImageCanvas
 from widgets.image_stack_view import ImageStackView
 
 log = logging.getLogger("lumistage.studio.capture")
@@ -233,8 +233,9 @@ class CapturePanel(Panel):
         self.resume_button.setEnabled(paused or (ready and not running and resumable))
         self.cancel_button.setEnabled(running)
         if not running:
-            needs = [what for ok, what in ((self.state.client is not None, "connect the LED controller (step 1)"),
-                                           (self.state.model is not None, "load a model (step 3)")) if not ok]
+            checks = ((self.state.client is not None, "connect the LED controller (step 1)"),
+                      (self.state.model is not None, "load a model (step 3)"))
+            needs = [what for ok, what in checks if not ok]
             self.progress.end("before capturing: " + " and ".join(needs) if needs else
                               ("ready: Preview, then Start capture" if self.session is None
                                else self.progress.format()))
@@ -286,7 +287,10 @@ class CapturePanel(Panel):
         full = 4095.0
         sat = float(np.mean(frame >= full * 0.97)) * 100
         self.preview.set_image(rgb_to_qimage(linear_to_srgb8(frame / full)))
-        self.progress.end(f"preview: max {float(frame.max()):.0f} counts of 4095, {sat:.1f} % saturated")
+        advice = (" — shorten the exposure" if sat > 5
+                  else " — lengthen the exposure" if frame.max() < 400 else "")
+        self.progress.end(f"preview at {self.exposure_ms.value():g} ms: max {float(frame.max()):.0f} of 4095 "
+                          f"counts, {sat:.1f} % saturated{advice} (capture meters its own exposure)")
 
     # -- capture -----------------------------------------------------------------------
     def _bracket(self):

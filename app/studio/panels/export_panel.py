@@ -5,7 +5,15 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from PySide6.QtWidgets import QComboBox, QFileDialog, QHBoxLayout, QLabel, QLineEdit, QPlainTextEdit, QPushButton
+from PySide6.QtWidgets import (
+    QComboBox,
+    QFileDialog,
+    QHBoxLayout,
+    QLabel,
+    QLineEdit,
+    QPlainTextEdit,
+    QPushButton,
+)
 
 from app.studio.panels.base import Panel
 from app.studio.parts import MissingPartError, has_part
@@ -13,59 +21,46 @@ from app.studio.session_state import Step, StepState
 
 log = logging.getLogger("lumistage.studio.export")
 
-# (format id, what the user reads, file suffix or "" for a folder)
-KNOWN_FORMATS = (
-    ("gltf", "glTF 2.0 (.gltf): textured quad, metal-rough + KHR_materials_anisotropy", ".gltf"),
-    ("mtlx", "MaterialX (.mtlx) with its texture files", ".mtlx"),
-    ("textures", "texture set (PNG + EXR, JSON stating each map's convention)", ""),
-)
+DESCRIPTIONS = {
+    "gltf": "glTF 2.0: textured quad, metal-rough + KHR_materials_anisotropy",
+    "mtlx": "MaterialX document with its texture files",
+    "textures": "texture set: PNG + EXR, a JSON states each map's meaning and convention",
+}
 
 
-def export_formats() -> list[tuple[str, str, str]]:
-    """The formats this build's ``pipeline.export`` can write."""
+def export_formats() -> list[tuple[str, str]]:
+    """(format id, description) of what this build's ``pipeline.export`` writes."""
     if not has_part("pipeline.export"):
         return []
-    import importlib
+    import pipeline.export as ex
 
-    pkg = importlib.import_module("pipeline.export")
-    if hasattr(pkg, "FORMATS"):
-        names = list(pkg.FORMATS)
-        return [f for f in KNOWN_FORMATS if f[0] in names] + [
-            (n, n, "") for n in names if n not in {k for k, _, _ in KNOWN_FORMATS}]
-    out = []
-    for fid, text, suffix in KNOWN_FORMATS:
-        module = {"gltf": "pipeline.export.gltf", "mtlx": "pipeline.export.materialx",
-                  "textures": "pipeline.export.textures"}[fid]
-        if has_part(module) and hasattr(importlib.import_module(module), _writer_name(fid)):
-            out.append((fid, text, suffix))
-    return out
+    if not hasattr(ex, "export_maps"):
+        return []
+    return [(f, DESCRIPTIONS.get(f, f)) for f in getattr(ex, "FORMATS", ())]
 
 
-def _writer_name(fid: str) -> str:
-    return {"gltf": "export_gltf", "mtlx": "export_materialx", "textures": "export_textures"}[fid]
+def default_output(fid: str, maps_folder: Path) -> Path:
+    import pipeline.export as ex
+
+    if hasattr(ex, "default_output"):
+        return Path(ex.default_output(fid, maps_folder))
+    return Path(maps_folder).parent / f"{Path(maps_folder).name}-{fid}"
 
 
 def export_job(_token, maps_folder: Path, fid: str, out: Path):
-    import importlib
-
+    """Worker job: ``pipeline.export.export_maps``; returns the main file and what was written."""
+    import pipeline.export as ex
     from pipeline.svbrdf import load_maps
 
+    if not hasattr(ex, "export_maps"):
+        raise MissingPartError("Export is not available in this build: "
+                               "pipeline.export.export_maps is missing")
     maps = load_maps(maps_folder)
-    pkg = importlib.import_module("pipeline.export")
-    if hasattr(pkg, "export_maps"):
-        result = pkg.export_maps(maps, fid, out)
-    else:
-        module = {"gltf": "pipeline.export.gltf", "mtlx": "pipeline.export.materialx",
-                  "textures": "pipeline.export.textures"}.get(fid)
-        if module is None or not has_part(module):
-            raise MissingPartError(f"export to {fid} is not available in this build")
-        result = getattr(importlib.import_module(module), _writer_name(fid))(maps, out)
-    path = Path(result) if isinstance(result, str | Path) else out
-    files = sorted(str(p.relative_to(path.parent)) for p in ([path] if path.is_file() else path.rglob("*"))
-                   if p.is_file())
-    if path.is_file():
-        files = sorted(str(p.name) for p in path.parent.iterdir() if p.is_file())
-    return path, files
+    before = set(out.parent.rglob("*")) if out.parent.exists() else set()
+    path = Path(ex.export_maps(maps, fid, out))
+    root = path.parent
+    written = sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file() and p not in before)
+    return path, written or [path.name]
 
 
 class ExportPanel(Panel):
@@ -109,8 +104,8 @@ class ExportPanel(Panel):
     def refresh_formats(self) -> None:
         self.format_combo.clear()
         formats = export_formats()
-        for fid, text, suffix in formats:
-            self.format_combo.addItem(text, (fid, suffix))
+        for fid, text in formats:
+            self.format_combo.addItem(f"{fid} — {text}", fid)
         if not formats:
             self.show_notice("Export is not available in this build: pipeline.export is missing.", "missing")
         else:
@@ -128,14 +123,12 @@ class ExportPanel(Panel):
         data = self.format_combo.currentData()
         if folder is None or data is None:
             return
-        fid, suffix = data
-        base = Path(folder).parent / "export"
-        self.out_edit.setText(str(base / (f"{Path(folder).name}{suffix}" if suffix else fid)))
+        self.out_edit.setText(str(default_output(data, Path(folder))))
 
     def _browse(self) -> None:
         data = self.format_combo.currentData()
-        if data and data[1]:
-            path, _ = QFileDialog.getSaveFileName(self, "Export to", self.out_edit.text(), f"*{data[1]}")
+        if data in ("gltf", "mtlx"):
+            path, _ = QFileDialog.getSaveFileName(self, "Export to", self.out_edit.text())
         else:
             path = QFileDialog.getExistingDirectory(self, "Export to folder", self.out_edit.text())
         if path:
@@ -147,8 +140,8 @@ class ExportPanel(Panel):
             return
         out = Path(self.out_edit.text())
         self.export_button.setEnabled(False)
-        self.mark(StepState.RUNNING, f"writing {data[0]}")
-        self.ctx.run("export", export_job, folder, data[0], out, on_return=self._done,
+        self.mark(StepState.RUNNING, f"writing {data}")
+        self.ctx.run("export", export_job, folder, data, out, on_return=self._done,
                      on_error=lambda _e: self.mark(StepState.ATTENTION, "export failed"),
                      on_finish=lambda: self.export_button.setEnabled(True), context="Export")
 

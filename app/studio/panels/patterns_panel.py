@@ -198,8 +198,10 @@ class PatternsPanel(Panel):
                          "info")
         self._enable()
         log.info("model %s loaded (%d patterns)", model.path, model.num_patterns)
-        self.mark(StepState.ATTENTION if self.state.client is not None else StepState.ATTENTION,
-                  f"{Path(str(model.path)).name} loaded — upload to the device")
+        name = Path(str(model.path)).name
+        connected = self.state.client is not None
+        self.mark(StepState.ATTENTION, f"{name} loaded — upload to the device" if connected
+                  else f"{name} loaded — connect the device (step 1), then upload")
 
     @staticmethod
     def _float(model):

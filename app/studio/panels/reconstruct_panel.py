@@ -31,17 +31,21 @@ def progress_numbers(value) -> tuple[int, int, str] | None:
 
 
 def reconstruct_job(token, session: Path, out: Path, device: str):
-    reconstruct_session = need_attr("pipeline.reconstruct", "reconstruct_session", "Reconstruction")
-    result = reconstruct_session(session, out, device=device, progress=token.progress,
-                                 cancel=token.cancelled, resume=True)
-    if hasattr(result, "__next__"):  # a generator-style implementation
-        for event in result:
-            token.progress(event)
-            token.checkpoint()
-        result = out
+    """Worker job: the pipeline's reconstruction generator (each event a progress report and a
+    cancel point), or its callback form when only that exists."""
+    from app.studio.parts import has_part
+
+    need_attr("pipeline.reconstruct", "reconstruct_session", "Reconstruction")
+    import pipeline.reconstruct as rec
+
+    if has_part("pipeline.reconstruct") and hasattr(rec, "reconstruct_steps"):
+        yield from rec.reconstruct_steps(session, out, device, cancel=token.cancelled, resume=True)
+        folder = out
+    else:
+        folder = Path(rec.reconstruct_session(session, out, device=device, progress=token.progress,
+                                              cancel=token.cancelled, resume=True))
     from pipeline.svbrdf import load_maps
 
-    folder = Path(result) if result is not None else out
     return folder, load_maps(folder)
 
 

@@ -245,7 +245,7 @@ class RigPanel(Panel):
             f"{info.num_leds} LEDs, {info.slots} pattern slots\n"
             f"STATUS shown slot {shown}, {status.leds_on} LEDs on, "
             f"uploaded slots {list(status.uploaded_slots) or 'none'}, errors {status.error_count}\n"
-            f"device {self.state.device_url}")
+            f"device {'virtual rig on ' if self.state.virtual is not None else ''}{self.state.device_url}")
 
     def disconnect_device(self) -> None:
         self.state.disconnect_device()

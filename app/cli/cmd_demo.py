@@ -1,0 +1,49 @@
+"""``lumistage demo --out DIR``: the whole chain on the virtual rig, scored against ground truth."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from pipeline.demo import DEFAULT_BINNING, DEFAULT_RESOLUTION, DEFAULT_SAMPLE
+
+    p = subparsers.add_parser(
+        "demo", help="capture, reconstruct and score a built-in sample on the virtual rig",
+        description="On the virtual mini rig: capture a built-in sample under the shipped mini-16 patterns, "
+        "reconstruct it, capture and fit the OLAT ground truth, render all three under novel point and disk "
+        "lights and a novel view, and write DIR/report.json (PSNR, SSIM, parameter errors, seconds) and "
+        "DIR/comparison.png. An interrupted demo resumes from what DIR holds.")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--sample", default=DEFAULT_SAMPLE,
+                   help=f"built-in sample (brushed-metal, glossy-checker, leather, woven-fabric) or maps "
+                   f"folder (default {DEFAULT_SAMPLE})")
+    p.add_argument("--model", default="mini-16", help="model name or folder (default mini-16)")
+    p.add_argument("--resolution", type=int, default=DEFAULT_RESOLUTION,
+                   help=f"texels per side of the sample maps (default {DEFAULT_RESOLUTION})")
+    p.add_argument("--binning", type=int, default=DEFAULT_BINNING,
+                   help=f"virtual camera binning (default {DEFAULT_BINNING})")
+    p.add_argument("--seed", type=int, default=0, help="camera noise seed")
+    p.add_argument("--device-torch", dest="torch_device", default="auto",
+                   help="torch device: auto (CUDA when present), cpu, cuda")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.cli.common import torch_device
+    from pipeline.demo import run_demo_steps
+
+    last = ""
+    for ev in run_demo_steps(args.out, args.sample, model=args.model, resolution=args.resolution,
+                             binning=args.binning, seed=args.seed, device=torch_device(args.torch_device)):
+        line = f"[{ev.stage}] {ev.done}/{ev.total} {ev.message}"
+        if ev.stage != last or ev.done == ev.total or ev.done % 50 == 0 or ev.stage in ("fit", "render"):
+            print(line, flush=True)
+        last = ev.stage
+    from pipeline.demo import read_report
+
+    rep = read_report(f"{args.out}/report.json")
+    print(f"reconstruction: PSNR {rep['psnr_db_mean']:.2f} dB, SSIM {rep['ssim_mean']:.4f}; "
+          f"OLAT fit: PSNR {rep['olat']['psnr_db_mean']:.2f} dB, SSIM {rep['olat']['ssim_mean']:.4f}; "
+          f"{rep['seconds']['total']:.0f} s")
+    return 0

@@ -1,0 +1,298 @@
+"""The end-to-end demo: virtual capture, reconstruction, OLAT ground truth, relit comparison.
+
+On the virtual rig (virtual LED controller + virtual camera, the real protocol and file
+formats): capture a built-in sample under the shipped model's patterns, reconstruct it;
+capture the same sample one LED at a time and fit that (the OLAT fit, the best any
+fitting of this rig can do); render the ground-truth maps, the reconstruction and the
+OLAT fit under novel lights and a novel view, and score them (pipeline.metrics).
+Choices and measured figures: docs/demo.md.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import CancelledError, LumistageError
+from pipeline.render import DiskLight, Light, PointLight, render_maps
+from pipeline.svbrdf import SvbrdfMaps, load_maps
+
+REPORT_FORMAT = "lumistage-demo-report"
+REPORT_VERSION = 1
+DEFAULT_SAMPLE = "brushed-metal"
+DEFAULT_MODEL = "mini-16"
+DEFAULT_RESOLUTION = 64  # texels per side of the 120 mm sample: 1.9 mm, coarser than a binned pixel
+DEFAULT_BINNING = 2
+NOVEL_VIEW = (70.0, -150.0, 180.0)  # not the camera (0, -200, 200): 20 deg around, 5 deg higher
+DIFF_RANGE = 0.25  # |display difference| mapped to the full colour scale of the difference images
+
+
+@dataclass(frozen=True)
+class DemoRender:
+    name: str
+    light: Light
+    view: tuple[float, float, float]
+
+    def describe(self) -> dict[str, Any]:
+        lt = self.light
+        if isinstance(lt, PointLight):
+            light = {"type": "point", "position": list(lt.position), "power": float(lt.points().powers[0])}
+        else:
+            light = {"type": "disk", "center": list(lt.center), "radius_mm": lt.radius,
+                     "power": float(lt.points().powers.sum()), "normal": lt.resolved_normal().tolist()}
+        return {"name": self.name, "light": light, "view": list(self.view)}
+
+
+NOVEL_RENDERS = (
+    DemoRender("point-front-right", PointLight((60.0, -50.0, 150.0)), NOVEL_VIEW),
+    DemoRender("point-back-left-low", PointLight((-90.0, 70.0, 90.0)), NOVEL_VIEW),
+    DemoRender("disk-40mm-left", DiskLight((-70.0, -30.0, 160.0), 40.0), NOVEL_VIEW),
+    DemoRender("disk-25mm-back", DiskLight((20.0, 90.0, 130.0), 25.0), NOVEL_VIEW),
+)
+
+
+@dataclass(frozen=True)
+class DemoEvent:
+    stage: str  # capture | olat-capture | reconstruct | olat-fit | render | done
+    done: int
+    total: int
+    message: str
+
+
+def _atomic_json(path: Path, doc: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _capture(folder: Path, rig: Any, sample: SvbrdfMaps, *, olat: bool, model: str, binning: int, seed: int,
+             cancel: Callable[[], bool] | None, stage: str, olat_rig: Any = None) -> Iterator[DemoEvent]:
+    """One virtual capture into ``folder`` (resumed if a previous run left it unfinished)."""
+    from pipeline.acquisition.capture import CaptureToken, run_capture
+    from pipeline.acquisition.geometry import PinholeCamera
+    from pipeline.acquisition.session import MANIFEST, Session
+    from pipeline.acquisition.setup import CameraSpec, model_patterns, open_capture_rig
+
+    resuming = (folder / MANIFEST).exists()
+    crig = open_capture_rig(rig, "virtual", CameraSpec("virtual"), binning=binning, seed=seed,
+                            sample_maps=sample)
+    try:
+        cam = crig.camera
+        if resuming:
+            session = Session.open(folder)
+        else:
+            common = {"rig": rig, "camera": cam.describe(), "ground_truth": sample,
+                      "camera_model": PinholeCamera.from_rig(rig.camera).resized(cam.width, cam.height)}
+            if olat:
+                session = Session.create(folder, kind="olat", olat_rig=olat_rig or rig, **common)
+            else:
+                patterns, info = model_patterns(model, rig)
+                session = Session.create(folder, kind="patterns", patterns=patterns, model=info, **common)
+        token = CaptureToken()
+        for ev in run_capture(session, cam, crig.controller, token=token):
+            if cancel is not None and cancel():
+                token.cancel()
+            yield DemoEvent(stage, ev.done, ev.total, ev.message)
+    finally:
+        crig.close()
+
+
+def _common_mask(*maps: SvbrdfMaps) -> np.ndarray:
+    m = np.ones(maps[0].shape, bool)
+    for mp in maps:
+        if mp.mask is not None:
+            m &= mp.mask
+    return m
+
+
+def parameter_errors(gt: SvbrdfMaps, fit: SvbrdfMaps, mask: np.ndarray) -> dict[str, float]:
+    """Per-texel errors of fitted maps against the ground truth, over ``mask``.
+
+    Roughness is compared as the sorted pair (larger, smaller α), since a fit reports
+    αx >= αy with the tangent along αx while ground truth may use either order.
+    """
+    n_gt = gt.normal / np.linalg.norm(gt.normal, axis=-1, keepdims=True)
+    n_fit = fit.normal / np.linalg.norm(fit.normal, axis=-1, keepdims=True)
+    ang = np.degrees(np.arccos(np.clip(np.sum(n_gt * n_fit, -1), -1.0, 1.0)))[mask]
+    a_gt = np.sort(np.stack([gt.alpha_x, gt.alpha_y], -1), -1)[mask]
+    a_fit = np.sort(np.stack([fit.alpha_x, fit.alpha_y], -1), -1)[mask]
+    log_err = np.abs(np.log(np.maximum(a_fit, 1e-6)) - np.log(np.maximum(a_gt, 1e-6)))
+    return {
+        "normal_angle_deg_mean": float(ang.mean()),
+        "normal_angle_deg_median": float(np.median(ang)),
+        "roughness_log_error_mean": float(log_err.mean()),
+        "roughness_rel_error_median": float(np.median(np.abs(a_fit / np.maximum(a_gt, 1e-6) - 1))),
+        "rho_d_abs_error_mean": float(np.abs(fit.rho_d - gt.rho_d)[mask].mean()),
+        "rho_s_abs_error_mean": float(np.abs(fit.rho_s - gt.rho_s)[mask].mean()),
+        "texels": int(mask.sum()),
+    }
+
+
+def _score(renders: list[dict[str, Any]]) -> dict[str, Any]:
+    return {"renders": renders,
+            "psnr_db_mean": float(np.mean([r["psnr_db"] for r in renders])),
+            "ssim_mean": float(np.mean([r["ssim"] for r in renders]))}
+
+
+def comparison_image(rows: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
+    """Fig. 11-style grid: per render, ground truth | reconstruction | OLAT fit | two differences.
+
+    Images are display-encoded floats in [0, 1]; the difference columns colour-code
+    |image - ground truth| (mean over RGB) on the inferno scale, 0 .. DIFF_RANGE.
+    """
+    import cv2
+
+    from pipeline.layout_image import colormap
+
+    h, w = rows[0][1].shape[:2]
+    scale = max(1, 192 // max(h, w))
+    cell_h, cell_w, label_h, pad = h * scale, w * scale, 18, 4
+    heads = ["ground truth", "reconstruction", "OLAT fit", "|recon - gt|", "|OLAT - gt|"]
+    out_h = label_h + len(rows) * (cell_h + label_h + pad)
+    out_w = 5 * (cell_w + pad) + pad
+    canvas = np.full((out_h, out_w, 3), 255, np.uint8)
+    for j, head in enumerate(heads):
+        x = pad + j * (cell_w + pad)
+        cv2.putText(canvas, head, (x, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+    for i, (name, gt, rec, olat) in enumerate(rows):
+        y = label_h + i * (cell_h + label_h + pad)
+        cv2.putText(canvas, name, (pad, y + 13), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+        y += label_h
+        cells = [np.round(np.clip(im, 0, 1) * 255).astype(np.uint8) for im in (gt, rec, olat)]
+        for d in (rec, olat):
+            diff = np.abs(d - gt).mean(axis=-1)
+            cells.append(colormap(diff, 0.0, DIFF_RANGE))
+        for j, cell in enumerate(cells):
+            big = np.repeat(np.repeat(cell, scale, 0), scale, 1)
+            x = pad + j * (cell_w + pad)
+            canvas[y:y + cell_h, x:x + cell_w] = big
+    return canvas
+
+
+def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, model: str = DEFAULT_MODEL,
+                   resolution: int = DEFAULT_RESOLUTION, binning: int = DEFAULT_BINNING, seed: int = 0,
+                   device: str = "cpu", cancel: Callable[[], bool] | None = None,
+                   renders: tuple[DemoRender, ...] = NOVEL_RENDERS, olat_rig: Any = None
+                   ) -> Iterator[DemoEvent]:
+    """The demo as a generator of progress events; writes everything into ``out``.
+
+    ``olat_rig`` (a subset of the mini rig's LEDs) shortens the OLAT capture for tests;
+    the demo proper lights every LED of the rig.
+    """
+    from pipeline.acquisition.samples import load_sample
+    from pipeline.layout_image import write_png
+    from pipeline.metrics import compare_renders, reference_exposure, to_display
+    from pipeline.reconstruct import reconstruct_steps
+    from pipeline.rig import load_rig
+
+    t_start = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rig = load_rig("mini")
+    truth = load_sample(sample, resolution)
+    seconds: dict[str, float] = {}
+
+    def timed(stage: str, steps: Iterator[Any], convert: Callable[[Any], DemoEvent]) -> Iterator[DemoEvent]:
+        t = time.perf_counter()
+        for ev in steps:
+            if cancel is not None and cancel():
+                raise CancelledError("demo cancelled")
+            yield convert(ev)
+        seconds[stage] = round(time.perf_counter() - t, 2)
+
+    def from_reconstruct(stage: str) -> Callable[[Any], DemoEvent]:
+        return lambda ev: DemoEvent(stage, ev.done, ev.total, ev.message)
+
+    yield from timed("capture", _capture(out / "session", rig, truth, olat=False, model=model,
+                                         binning=binning, seed=seed, cancel=cancel, stage="capture"),
+                     lambda e: e)
+    yield from timed("reconstruct", reconstruct_steps(out / "session", out / "maps", device, cancel=cancel),
+                     from_reconstruct("reconstruct"))
+    yield from timed("olat_capture", _capture(out / "olat-session", rig, truth, olat=True, model=model,
+                                              binning=binning, seed=seed + 1, cancel=cancel,
+                                              stage="olat-capture", olat_rig=olat_rig), lambda e: e)
+    yield from timed("olat_fit", reconstruct_steps(out / "olat-session", out / "olat-maps", device,
+                                                   cancel=cancel),
+                     from_reconstruct("olat-fit"))
+
+    t = time.perf_counter()
+    rec, olat = load_maps(out / "maps"), load_maps(out / "olat-maps")
+    gt = load_maps(out / "session" / "ground_truth")
+    mask = _common_mask(rec, olat)
+    gt_m, rec_m, olat_m = (replace(m, mask=mask) for m in (gt, rec, olat))
+    scored: dict[str, list[dict[str, Any]]] = {"reconstruction": [], "olat": []}
+    rows = []
+    for i, r in enumerate(renders):
+        yield DemoEvent("render", i, len(renders), f"rendering {r.name}")
+        img_gt = render_maps(gt_m, r.light, r.view, device)
+        img_rec = render_maps(rec_m, r.light, r.view, device)
+        img_olat = render_maps(olat_m, r.light, r.view, device)
+        for key, img in (("reconstruction", img_rec), ("olat", img_olat)):
+            c = compare_renders(img_gt, img)
+            scored[key].append({**r.describe(), "psnr_db": round(c["psnr_db"], 3),
+                                "ssim": round(c["ssim"], 5),
+                                "exposure_scale": c["exposure_scale"]})
+        s = reference_exposure(img_gt)
+        rows.append((r.name, to_display(img_gt, s), to_display(img_rec, s), to_display(img_olat, s)))
+    write_png(out / "comparison.png", comparison_image(rows))
+    seconds["render"] = round(time.perf_counter() - t, 2)
+    seconds["total"] = round(time.perf_counter() - t_start, 2)
+
+    from pipeline.acquisition.session import Session
+
+    info = Session.open(out / "session").manifest
+    recon = _score(scored["reconstruction"])
+    olat_score = _score(scored["olat"])
+    report = {
+        "format": REPORT_FORMAT, "version": REPORT_VERSION,
+        "sample": sample, "rig": rig.name, "model": info.get("model"),
+        "num_patterns": int(info["num_images"]), "map_resolution": list(gt.shape), "camera": info["camera"],
+        "camera_noise": "virtual sensor: Poisson shot noise with a 10,000 e- full well (1 % of full scale at "
+                        "full scale) plus 3 e- read noise, 12-bit, HDR bracketing",
+        "metric": "PSNR (peak 1) and SSIM (Gaussian 11x11, sigma 1.5) on sRGB-encoded renders, exposure "
+                  "from the ground truth's 99th percentile, texels seen by both fits",
+        **recon,
+        "olat": olat_score,
+        "gap_to_olat_db": round(olat_score["psnr_db_mean"] - recon["psnr_db_mean"], 3),
+        "parameter_errors": {"reconstruction": parameter_errors(gt, rec, mask),
+                             "olat": parameter_errors(gt, olat, mask)},
+        "seconds": seconds,
+        "files": {"session": "session", "maps": "maps", "olat_session": "olat-session",
+                  "olat_maps": "olat-maps",
+                  "comparison": "comparison.png"},
+    }
+    _atomic_json(out / "report.json", report)
+    yield DemoEvent("done", 1, 1, f"wrote {out / 'report.json'}")
+
+
+def run_demo(out: str | Path, sample: str = DEFAULT_SAMPLE, **kwargs: Any) -> dict[str, Any]:
+    """Run the demo to the end; returns the report (also in ``out/report.json``)."""
+    for _ in run_demo_steps(out, sample, **kwargs):
+        pass
+    return read_report(Path(out) / "report.json")
+
+
+def read_report(path: str | Path) -> dict[str, Any]:
+    """Read a demo report, checking its format and version."""
+    from pipeline.errors import FileFormatError
+
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise LumistageError(f"{path}: no demo report") from None
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(path, f"line {exc.lineno}", exc.msg) from None
+    if doc.get("format") != REPORT_FORMAT:
+        raise FileFormatError(path, "format", f"must be {REPORT_FORMAT!r}")
+    if doc.get("version") != REPORT_VERSION:
+        raise FileFormatError(path, "version", f"{doc.get('version')!r} is not supported")
+    return doc

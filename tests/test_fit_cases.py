@@ -1,0 +1,142 @@
+"""fit_lumitexels on degenerate points, colour input, progress/cancel and bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.errors import CancelledError, LumistageError
+from pipeline.fit import FitFlags, FitResult, fit_lumitexels
+from pipeline.fit.flags import describe
+from pipeline.lumitexel import RigTensors, render_lumitexels
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _render(rig, normal, tangent, rho_d, rho_s, ax, ay, position=None):
+    n = len(rho_d)
+    t = lambda v: torch.as_tensor(np.asarray(v, dtype=np.float64))  # noqa: E731
+    pos = t(np.zeros((n, 3)) if position is None else position)
+    nrm = torch.nn.functional.normalize(t(normal), dim=-1)
+    m = render_lumitexels(RigTensors.from_rig(rig, dtype=torch.float64), pos, nrm, t(tangent),
+                          t(rho_d), t(rho_s), t(ax), t(ay))
+    return m.numpy().astype(np.float32), pos.numpy().astype(np.float32)
+
+
+def _finite(r: FitResult) -> None:
+    for name, a in r.arrays().items():
+        assert np.all(np.isfinite(a)), name
+
+
+def test_degenerate_points_get_valid_parameters_and_flags(mini_rig) -> None:
+    normal = [[0, 0, 1], [0.1, 0.2, 1], [0, 0, 1], [0, 0.9999, 0.014], [0.2, 0, 1]]
+    tangent = [[1, 0, 0]] * 5
+    m, pos = _render(mini_rig, normal, tangent, [0.5, 0.6, 0.4, 0.5, 0.3], [0.5, 0.0, 0.6, 0.5, 0.8],
+                     [0.2, 0.1, 0.05, 0.1, 0.1], [0.1, 0.1, 0.05, 0.1, 0.1])
+    m[0] = 0.0  # all dark
+    m[4, 1:] = np.nan_to_num(m[4, 1:])  # (unchanged) keep the row
+    m[4, 5] = np.nan  # one bad entry
+    r = fit_lumitexels(mini_rig, m, pos)
+    _finite(r)
+    assert r.flags[0] & FitFlags.DARK
+    assert r.flags[1] & FitFlags.NO_SPECULAR, describe(int(r.flags[1]))
+    assert r.alpha_x[1] == pytest.approx(0.1) and r.rho_s[1].max() < 1e-3
+    assert abs(r.rho_d[1, 0] - 0.6) < 1e-3
+    assert r.flags[4] & FitFlags.INVALID_INPUT
+    assert r.residual.shape == (5,) and np.all(r.residual >= 0)
+    assert r.flags[2] == 0 or r.flags[2] == FitFlags.ISOTROPIC
+    np.testing.assert_allclose(r.normal[2], [0, 0, 1], atol=1e-3)
+
+
+def test_grazing_normal_is_flagged(mini_rig) -> None:
+    # a normal 86 degrees from the zenith, tilted towards the camera (at -y)
+    m, pos = _render(mini_rig, [[0, -0.9976, 0.0698]], [[1, 0, 0]], [0.5], [0.3], [0.2], [0.2])
+    r = fit_lumitexels(mini_rig, m, pos)
+    _finite(r)
+    assert r.flags[0] & FitFlags.GRAZING, describe(int(r.flags[0]))
+
+
+def test_saturated_entries_are_left_out(gt_rig) -> None:
+    m, pos = _render(gt_rig, [[0.1, -0.1, 1]], [[1, 0, 0]], [0.3], [0.9], [0.05], [0.05])
+    clip = float(np.sort(m[0])[-6])  # the 6 brightest entries clip
+    clipped = np.minimum(m, clip)
+    r = fit_lumitexels(gt_rig, clipped, pos)
+    assert r.flags[0] & FitFlags.SATURATED
+    n_true = np.array([0.1, -0.1, 1]) / np.linalg.norm([0.1, -0.1, 1])
+    assert np.degrees(np.arccos(min(1.0, float(r.normal[0] @ n_true)))) < 0.5
+    # with the level given explicitly, the same
+    r2 = fit_lumitexels(gt_rig, clipped, pos, saturation=clip)
+    assert r2.flags[0] & FitFlags.SATURATED
+    assert abs(float(r2.alpha_x[0]) - 0.05) / 0.05 < 0.05
+
+
+def test_rgb_albedos_by_channel(mini_rig) -> None:
+    rho_d = np.array([[0.8, 0.4, 0.1], [0.2, 0.5, 0.3]])
+    rho_s = np.array([[0.3, 0.3, 0.6], [0.9, 0.1, 0.5]])
+    normal, tangent = [[0.1, 0.05, 1], [-0.2, 0.1, 1]], [[1, 0, 0], [0, 1, 0]]
+    ax, ay = [0.15, 0.3], [0.05, 0.1]
+    pos = np.array([[10.0, -5.0, 0.0], [-20.0, 15.0, 0.0]])
+    rgb = np.stack([_render(mini_rig, normal, tangent, rho_d[:, k], rho_s[:, k], ax, ay, pos)[0]
+                    for k in range(3)], axis=1)
+    r = fit_lumitexels(mini_rig, rgb, pos)
+    assert r.rho_d.shape == (2, 3) and r.rho_s.shape == (2, 3)
+    np.testing.assert_allclose(r.rho_d, rho_d, atol=3e-3)
+    np.testing.assert_allclose(r.rho_s, rho_s, atol=3e-3)
+    np.testing.assert_allclose(r.alpha_x, [0.15, 0.3], rtol=0.02)
+    # the tangent is along αx (canonical), modulo π; the renderer made it ⟂ n
+    for i in range(2):
+        n = np.asarray(normal[i], float) / np.linalg.norm(normal[i])
+        t = np.asarray(tangent[i], float) - (np.asarray(tangent[i], float) @ n) * n
+        assert abs(float(r.tangent[i] @ (t / np.linalg.norm(t)))) > 0.9999
+    assert np.all(r.residual < 1e-3)
+
+
+def test_grey_input_gives_equal_channels_and_swapped_alphas_canonical(mini_rig) -> None:
+    # αy > αx in the truth: the fit reports αx >= αy with the tangent turned by 90°
+    m, pos = _render(mini_rig, [[0, 0, 1]], [[1, 0, 0]], [0.2], [0.7], [0.05], [0.2])
+    r = fit_lumitexels(mini_rig, m, pos)
+    assert np.all(r.rho_d[0] == r.rho_d[0, 0])
+    assert r.alpha_x[0] == pytest.approx(0.2, rel=0.02)
+    assert r.alpha_y[0] == pytest.approx(0.05, rel=0.02)
+    assert abs(float(r.tangent[0] @ [0, 1, 0])) > 0.999
+
+
+def test_progress_and_cancel(mini_rig, monkeypatch: pytest.MonkeyPatch) -> None:
+    import pipeline.fit.fitter as fitter
+
+    monkeypatch.setattr(fitter, "CHUNK_ELEMENTS", 640 * 16)  # chunks of 16 points
+    m, pos = _render(mini_rig, [[0, 0, 1]] * 40, [[1, 0, 0]] * 40, [0.5] * 40, [0.5] * 40,
+                     [0.1] * 40, [0.1] * 40)
+    seen: list[tuple[int, int]] = []
+    r = fit_lumitexels(mini_rig, m, pos, progress=lambda d, t: seen.append((d, t)))
+    assert seen == [(16, 40), (32, 40), (40, 40)] and len(r) == 40
+    calls = {"n": 0}
+
+    def cancel() -> bool:
+        calls["n"] += 1
+        return calls["n"] > 3
+
+    with pytest.raises(CancelledError):
+        fit_lumitexels(mini_rig, m, pos, cancel=cancel)
+
+
+def test_bad_input_is_a_clear_error(mini_rig) -> None:
+    good = np.zeros((4, 640), np.float32)
+    pos = np.zeros((4, 3), np.float32)
+    with pytest.raises(LumistageError, match="640 LEDs"):
+        fit_lumitexels(mini_rig, np.zeros((4, 641), np.float32), pos)
+    with pytest.raises(LumistageError, match=r"\(N, 3, c\)"):
+        fit_lumitexels(mini_rig, np.zeros((4, 2, 640), np.float32), pos)
+    with pytest.raises(LumistageError, match="positions"):
+        fit_lumitexels(mini_rig, good, np.zeros((3, 3), np.float32))
+    with pytest.raises(LumistageError, match="NaN"):
+        fit_lumitexels(mini_rig, good, np.full((4, 3), np.nan, np.float32))
+    empty = fit_lumitexels(mini_rig, np.zeros((0, 640), np.float32), np.zeros((0, 3), np.float32))
+    assert len(empty) == 0

@@ -1,0 +1,196 @@
+"""Reconstruction from small virtual sessions: accuracy, OLAT, resume after cancel, bounded memory."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.errors import CancelledError, LumistageError
+
+BINNING = 8  # 32 x 25 pixel camera
+RESOLUTION = 6  # 6 x 6 texels of 20 mm, each larger than a binned pixel
+
+
+def _uniform_sample(resolution: int):
+    """A sample whose every texel is the same glossy anisotropic material, tilted a little."""
+    from pipeline.svbrdf import SvbrdfMaps
+
+    h = w = resolution
+    n = np.array([0.15, -0.1, 1.0])
+    n /= np.linalg.norm(n)
+    t = np.cross([0.0, 1.0, 0.0], n)
+    t /= np.linalg.norm(t)
+    full = lambda v: np.broadcast_to(np.asarray(v, np.float32), (h, w, *np.shape(v))).copy()  # noqa: E731
+    return SvbrdfMaps(full(n), full(t), full(0.25), full(0.12), full([0.5, 0.3, 0.2]), full([0.6, 0.6, 0.6]),
+                      extent_mm=(-60.0, -60.0, 60.0, 60.0), metadata={"sample": "uniform-test"})
+
+
+def _capture(folder: Path, rig, sample, olat_rig=None, model="mini-16"):
+    from pipeline.acquisition.capture import run_capture
+    from pipeline.acquisition.geometry import PinholeCamera
+    from pipeline.acquisition.session import Session
+    from pipeline.acquisition.setup import CameraSpec, model_patterns, open_capture_rig
+
+    crig = open_capture_rig(rig, "virtual", CameraSpec("virtual"), binning=BINNING, seed=3,
+                            sample_maps=sample)
+    try:
+        cam = crig.camera
+        common = {"rig": rig, "camera": cam.describe(), "ground_truth": sample,
+                  "camera_model": PinholeCamera.from_rig(rig.camera).resized(cam.width, cam.height)}
+        if olat_rig is not None:
+            session = Session.create(folder, kind="olat", olat_rig=olat_rig, **common)
+        else:
+            patterns, info = model_patterns(model, rig)
+            session = Session.create(folder, kind="patterns", patterns=patterns, model=info, **common)
+        for _ in run_capture(session, cam, crig.controller):
+            pass
+    finally:
+        crig.close()
+    return folder
+
+
+@pytest.fixture(scope="module")
+def patterns_session(tmp_path_factory, mini_rig):
+    return _capture(tmp_path_factory.mktemp("rec") / "session", mini_rig, _uniform_sample(RESOLUTION))
+
+
+@pytest.fixture(scope="module")
+def top_rig(mini_rig):
+    """The mini rig's top board alone: an OLAT rig that is a subset of mini (192 LEDs)."""
+    from pipeline.rig import rig_from_dict
+
+    src = json.loads(json.dumps(mini_rig.source))
+    src["name"] = "mini-top"
+    src["boards"] = [b for b in src["boards"] if b["name"] == "top"]
+    return rig_from_dict(src, "mini-top")
+
+
+def test_texel_pixels_see_their_texels(patterns_session):
+    from pipeline.acquisition.session import Session
+    from pipeline.reconstruct import texel_grid, texel_pixels
+
+    s = Session.open(patterns_session)
+    grid = texel_grid(s)
+    assert grid.shape == (RESOLUTION, RESOLUTION) and grid.extent_mm == (-60, -60, 60, 60)
+    positions, valid = s.pixel_positions()
+    tp = texel_pixels(s.camera_model(), grid, valid)
+    ok = tp >= 0
+    assert ok.mean() > 0.9
+    seen = positions.reshape(-1, 3)[tp[ok]]
+    # the pixel under a texel centre lies within one binned pixel footprint (< 8 mm) of it
+    assert np.max(np.linalg.norm(seen - grid.centres()[ok], axis=-1)) < 8.0
+
+
+def test_reconstruct_patterns_session(patterns_session, tmp_path):
+    from pipeline.reconstruct import reconstruct_session
+    from pipeline.svbrdf import load_maps
+
+    calls = []
+    out = reconstruct_session(patterns_session, tmp_path / "maps", chunk_pixels=16,
+                              progress=lambda d, t: calls.append((d, t)))
+    maps = load_maps(out)
+    gt = _uniform_sample(RESOLUTION)
+    assert maps.shape == gt.shape and maps.mask is not None and maps.mask.mean() > 0.9
+    assert calls[-1][0] == calls[-1][1] and not (tmp_path / "maps" / ".partial").exists()
+    m = maps.mask
+    ang = np.degrees(np.arccos(np.clip(np.sum(maps.normal * gt.normal, -1), -1, 1)))[m]
+    assert np.median(ang) < 10.0  # a 16-pattern decode is not exact, but the frame is found
+    assert np.median(np.abs(maps.rho_d - gt.rho_d)[m]) < 0.15
+    assert maps.metadata["session_kind"] == "patterns" and maps.metadata["model"]["sha256"]
+
+
+def test_reconstruct_olat_session_is_accurate(tmp_path, mini_rig, top_rig):
+    from pipeline.reconstruct import reconstruct_session
+    from pipeline.svbrdf import load_maps
+
+    gt = _uniform_sample(3)
+    session = _capture(tmp_path / "olat", mini_rig, gt, olat_rig=top_rig)
+    maps = load_maps(reconstruct_session(session, tmp_path / "maps"))
+    m = maps.mask
+    assert maps.metadata["session_kind"] == "olat" and maps.metadata["fit_rig"] == "mini-top" and m.any()
+    ang = np.degrees(np.arccos(np.clip(np.sum(maps.normal * gt.normal, -1), -1, 1)))[m]
+    # no decoder in the way: the fit is close to exact (top-board LEDs only, so judge the median)
+    assert np.median(ang) < 2.0
+    assert np.median(np.abs(maps.rho_d - gt.rho_d)[m]) < 0.03
+    hi, lo = np.maximum(maps.alpha_x, maps.alpha_y)[m], np.minimum(maps.alpha_x, maps.alpha_y)[m]
+    assert abs(np.median(hi) / 0.25 - 1) < 0.2 and abs(np.median(lo) / 0.12 - 1) < 0.2
+
+
+def test_cancel_then_resume_skips_finished_chunks(patterns_session, tmp_path, monkeypatch):
+    import pipeline.fit
+    from pipeline.reconstruct import reconstruct_session, reconstruct_steps
+    from pipeline.svbrdf import load_maps
+
+    out = tmp_path / "maps"
+    fitted = []
+    real_fit = pipeline.fit.fit_lumitexels
+
+    def counting_fit(rig, lum, pos, **kw):
+        fitted.append(int(lum.shape[0]))
+        return real_fit(rig, lum, pos, **kw)
+
+    monkeypatch.setattr(pipeline.fit, "fit_lumitexels", counting_fit)
+    stop = {"now": False}
+    with pytest.raises(CancelledError):
+        for ev in reconstruct_steps(patterns_session, out, chunk_pixels=12, cancel=lambda: stop["now"]):
+            if ev.stage == "fit":
+                stop["now"] = True  # cancel after the first chunk
+    chunks = sorted((out / ".partial").glob("chunk_*.npz"))
+    assert len(chunks) == 1 and not (out / "maps.json").exists()
+    first = list(fitted)
+    fitted.clear()
+    events = list(reconstruct_steps(patterns_session, out, chunk_pixels=12))
+    assert events[0].message.startswith("resuming: 12 of")
+    total = events[-1].total
+    assert sum(fitted) == total - 12 and sum(first) == 12  # nothing fitted twice
+    resumed = load_maps(out)
+    fresh = load_maps(reconstruct_session(patterns_session, tmp_path / "fresh", chunk_pixels=12))
+    np.testing.assert_allclose(resumed.normal, fresh.normal, atol=1e-5)
+    np.testing.assert_allclose(resumed.rho_d, fresh.rho_d, atol=1e-5)
+
+
+def test_partial_results_of_other_inputs_are_discarded(patterns_session, tmp_path):
+    from pipeline.reconstruct import PARTIAL, reconstruct_steps
+
+    out = tmp_path / "maps"
+    (out / PARTIAL).mkdir(parents=True)
+    (out / PARTIAL / "state.json").write_text('{"format": "lumistage-reconstruct-state", "fingerprint": "x"}')
+    np.savez(out / PARTIAL / "chunk_00000.npz", junk=np.zeros(3))
+    events = list(reconstruct_steps(patterns_session, out, chunk_pixels=1000))
+    assert not any(e.message.startswith("resuming") for e in events)
+    assert (out / "maps.json").exists()
+
+
+def test_memory_mapped_measurements(patterns_session, tmp_path, monkeypatch):
+    import pipeline.reconstruct as rec
+    from pipeline.svbrdf import load_maps
+
+    monkeypatch.setattr(rec, "RAM_BUDGET_BYTES", 1024)
+    seen = []
+    for ev in rec.reconstruct_steps(patterns_session, tmp_path / "maps", chunk_pixels=1000):
+        if ev.stage == "fit":
+            seen.append((tmp_path / "maps" / rec.PARTIAL / "measurements.npy").exists())
+    assert seen and all(seen)
+    assert load_maps(tmp_path / "maps").mask.any()
+
+
+def test_bad_inputs_give_one_line_errors(patterns_session, tmp_path, capsys):
+    from app.cli.main import main
+    from pipeline.reconstruct import reconstruct_session
+
+    with pytest.raises(LumistageError, match="not a Lumistage session"):
+        reconstruct_session(tmp_path / "nothing", tmp_path / "maps")
+    with pytest.raises(LumistageError, match="must not be the session folder"):
+        reconstruct_session(patterns_session, patterns_session)
+    broken = tmp_path / "broken"
+    import shutil
+
+    shutil.copytree(patterns_session, broken)
+    doc = json.loads((broken / "manifest.json").read_text())
+    doc["images"] = doc["images"][:5]
+    (broken / "manifest.json").write_text(json.dumps(doc))
+    assert main(["reconstruct", str(broken), "--out", str(tmp_path / "m")]) == 1
+    assert "incomplete" in capsys.readouterr().err
