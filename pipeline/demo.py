@@ -193,7 +193,7 @@ def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, model: str 
     from pipeline.reconstruct import reconstruct_steps
     from pipeline.rig import load_rig
 
-    t_start = time.perf_counter()
+    t_start, cpu_start = time.perf_counter(), time.process_time()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rig = load_rig("mini")
@@ -245,6 +245,8 @@ def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, model: str 
     write_png(out / "comparison.png", comparison_image(rows))
     seconds["render"] = round(time.perf_counter() - t, 2)
     seconds["total"] = round(time.perf_counter() - t_start, 2)
+    # CPU time of this process (all its threads): on a shared machine wall time says more about the others
+    seconds["cpu_total"] = round(time.process_time() - cpu_start, 2)
 
     from pipeline.acquisition.session import Session
 

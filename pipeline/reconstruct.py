@@ -153,45 +153,49 @@ def _load_chunk(path: Path, n: int) -> dict[str, np.ndarray] | None:
 
 @dataclass
 class _Calibration:
-    """The parts of a calibration that reconstruction applies (identity when there is none)."""
+    """What reconstruction applies of a calibration (interface E); identity when there is none.
 
-    color: np.ndarray  # (3, 3): corrected RGB = color @ camera RGB
-    albedo_scale: float
-    led_power: np.ndarray | None  # (c,) calibrated E_l of the capture rig, or None
+    ``pipeline.calibration.model.Calibration``: corrected RGB = albedo_scale x color_matrix @ RGB
+    (applied to the measurements: linear, so it commutes with the encoder and scales ρd, ρs),
+    and ``apply_to_rig`` gives the rig with calibrated LED powers and camera centre for the fit.
+    """
+
+    color: np.ndarray  # (3, 3), albedo scale included
+    cal: Any  # the Calibration, or None
     source: str | None
 
     @classmethod
     def of(cls, session: Any) -> _Calibration:
         cal = session.calibration()
         if cal is None:
-            return cls(np.eye(3), 1.0, None, None)
-        color = getattr(cal, "color_matrix", None)
-        if color is None:
-            color = getattr(cal, "color_correction", None)
-        scale = getattr(cal, "albedo_scale", 1.0)
-        power = getattr(cal, "led_power", None)
-        color = np.eye(3) if color is None else np.asarray(color, dtype=np.float64).reshape(3, 3)
-        return cls(color, float(1.0 if scale is None else scale),
-                   None if power is None else np.asarray(power, dtype=np.float64),
-                   str(session.manifest["calibration"]["path"]))
+            return cls(np.eye(3), None, None)
+        cal.check_rig(session.rig(), session.manifest["calibration"]["path"])
+        color = float(cal.albedo_scale) * np.asarray(cal.color_matrix, dtype=np.float64).reshape(3, 3)
+        return cls(color, cal, str(session.manifest["calibration"]["path"]))
 
+    def capture_rig(self, rig: Any) -> Any:
+        return rig if self.cal is None else self.cal.apply_to_rig(rig)
 
-def _rig_with_power(rig: Any, power: np.ndarray | None) -> Any:
-    """The rig the fit uses: the capture rig with calibrated LED powers when there are some."""
-    if power is None:
-        return rig
-    if power.shape != (rig.num_leds,):
-        raise LumistageError(f"calibration has {power.size} LED powers for {rig.num_leds} LEDs of rig "
-                             f"{rig.name!r}")
-    from pipeline.rig import rig_from_dict
+    def olat_rig(self, capture_rig: Any, olat: Any, device_leds: np.ndarray) -> Any:
+        """The OLAT rig with the calibrated powers of its LEDs and the calibrated camera."""
+        if self.cal is None:
+            return olat
+        from pipeline.rig import rig_from_dict
 
-    src = json.loads(json.dumps(rig.source))
-    start = 0
-    for board in src["boards"]:
-        n = int(board["columns"]) * int(board["rows"])
-        board["power"] = power[start:start + n].tolist()
-        start += n
-    return rig_from_dict(src, f"{rig.name} (calibrated powers)")
+        calibrated = self.cal.apply_to_rig(capture_rig)
+        rel = np.ones(capture_rig.num_leds) if self.cal.led_power is None else np.asarray(self.cal.led_power)
+        if rel.shape != (capture_rig.num_leds,):
+            raise LumistageError(f"{self.source}: calibration has {rel.size} LED powers for "
+                                 f"{capture_rig.num_leds} LEDs of rig {capture_rig.name!r}")
+        power = olat.power * rel[device_leds]
+        src = json.loads(json.dumps(olat.source))
+        start = 0
+        for board in src["boards"]:
+            n = int(board["columns"]) * int(board["rows"])
+            board["power"] = power[start:start + n].tolist()
+            start += n
+        src["camera"] = calibrated.source["camera"]
+        return rig_from_dict(src, f"{olat.name} (calibrated)")
 
 
 class _Plan:
@@ -226,14 +230,11 @@ class _Plan:
             if not np.array_equal(patterns, self.model.patterns_uint8()):
                 raise LumistageError(f"{session.folder}: the session's patterns are not those of model "
                                      f"{self.model.path}")
-            self.fit_rig = _rig_with_power(capture_rig, self.calibration.led_power)
+            self.fit_rig = self.calibration.capture_rig(capture_rig)
             self.scale = 1.0
         else:
-            olat = session.olat_rig()
-            power = self.calibration.led_power
-            if power is not None:
-                power = power[np.asarray(session.manifest["olat"]["device_leds"])]
-            self.fit_rig = _rig_with_power(olat, power)
+            leds = np.asarray(session.manifest["olat"]["device_leds"], dtype=np.int64)
+            self.fit_rig = self.calibration.olat_rig(capture_rig, session.olat_rig(), leds)
             self.scale = 255.0 / float(session.manifest["olat"]["value"])
         self.num_images = session.num_images
 
@@ -372,15 +373,14 @@ def _assemble(plan: _Plan, fits: dict[str, np.ndarray], seconds: float, device: 
         vals[~mask] = default
         return vals.reshape(h, w, *vals.shape[1:])
 
-    scale = plan.calibration.albedo_scale
     info = plan.session.manifest
     return SvbrdfMaps(
         normal=take("normal", np.array([0.0, 0.0, 1.0])).astype(np.float32),
         tangent=take("tangent", np.array([1.0, 0.0, 0.0])).astype(np.float32),
         alpha_x=take("alpha_x", np.array(0.1)).astype(np.float32),
         alpha_y=take("alpha_y", np.array(0.1)).astype(np.float32),
-        rho_d=(take("rho_d", np.zeros(3)) * scale).astype(np.float32),
-        rho_s=(take("rho_s", np.zeros(3)) * scale).astype(np.float32),
+        rho_d=take("rho_d", np.zeros(3)).astype(np.float32),
+        rho_s=take("rho_s", np.zeros(3)).astype(np.float32),
         extent_mm=plan.grid.extent_mm,
         residual=take("residual", np.array(0.0)).astype(np.float32),
         flags=take("flags", np.array(0)).astype(np.uint32),

@@ -57,7 +57,8 @@ def _new_session(folder, rig, cam, sample=None, patterns=None):
 
 
 def _records(session):
-    return {r["index"]: (r["sha256"], r["timestamp_utc"]) for r in Session.open(session.folder).manifest["images"]}
+    images = Session.open(session.folder).manifest["images"]
+    return {r["index"]: (r["sha256"], r["timestamp_utc"]) for r in images}
 
 
 def test_capture_writes_lumitexel_units_and_a_verifiable_manifest(tmp_path, mini_rig, sample, rigged):
@@ -177,7 +178,7 @@ def test_full_disk_loses_nothing_and_resumes(tmp_path, mini_rig, rigged, monkeyp
         real(path, image, attributes)
 
     monkeypatch.setattr(exr, "write_exr", full_after_six)
-    with pytest.raises(LumistageError, match="disk is full.*3 images already written are intact"):
+    with pytest.raises(LumistageError, match=r"disk is full.*3 images already written are intact"):
         list(run_capture(session, rigged.camera, rigged.client))
     monkeypatch.setattr(exr, "write_exr", real)
     reopened = Session.open(tmp_path / "s")
@@ -247,5 +248,5 @@ def test_bad_manifests_name_the_field(tmp_path, mini_rig, rigged):
         with pytest.raises(FileFormatError, match=field):
             Session.open(tmp_path / "s")
     path.write_text("{ not json")
-    with pytest.raises(FileFormatError, match="manifest.json: line 1"):
+    with pytest.raises(FileFormatError, match=r"manifest\.json: line 1"):
         Session.open(tmp_path / "s")

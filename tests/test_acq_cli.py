@@ -21,6 +21,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def test_capture_cli_with_model_then_resume_is_a_no_op(tmp_path, capsys):
     out = tmp_path / "s"
     assert main(["capture", "--model", "mini-16", "--camera", "virtual:woven-fabric", "--binning", "8",
+                 "--sample-resolution", "64",
                  "--out", str(out)]) == 0
     session = Session.open(out)
     assert session.complete and session.num_images == 16
@@ -43,7 +44,8 @@ def test_killed_capture_resumes_without_redoing_images(tmp_path):
     out = tmp_path / "s"
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "app.cli.main", "capture", "--model", "mini-16",
-                             "--binning", "8", "--realtime", "--exposure", "0.15", "--out", str(out)],
+                             "--binning", "8", "--sample-resolution", "64", "--realtime",
+                             "--exposure", "0.15", "--out", str(out)],
                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     manifest = out / "manifest.json"
     deadline = time.monotonic() + 60

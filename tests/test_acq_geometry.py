@@ -33,7 +33,8 @@ def test_binning_keeps_the_geometry(mini_rig):
 
 def test_distortion_roundtrip(mini_rig):
     base = PinholeCamera.from_rig(mini_rig.camera)
-    cam = PinholeCamera(base.width, base.height, base.K, base.R, base.t, np.array([-0.12, 0.05, 1e-3, -5e-4, 0]))
+    dist = np.array([-0.12, 0.05, 1e-3, -5e-4, 0])
+    cam = PinholeCamera(base.width, base.height, base.K, base.R, base.t, dist)
     pos, valid = pixel_positions(cam, cam.width, cam.height)
     uv = cam.project(pos[valid])
     v, u = np.nonzero(valid)

@@ -23,8 +23,8 @@ def test_sample_is_valid(name):
     m.validate()
     assert m.shape == (64, 64)
     assert m.extent_mm == (-60.0, -60.0, 60.0, 60.0)
-    assert 0.006 <= m.alpha_x.min() and m.alpha_x.max() <= 0.5
-    assert 0.006 <= m.alpha_y.min() and m.alpha_y.max() <= 0.5
+    assert m.alpha_x.min() >= 0.006 and m.alpha_x.max() <= 0.5
+    assert m.alpha_y.min() >= 0.006 and m.alpha_y.max() <= 0.5
     for a in (m.rho_d, m.rho_s):
         assert a.min() >= 0 and a.max() <= 1
     np.testing.assert_allclose(np.linalg.norm(m.normal, axis=-1), 1, atol=1e-5)

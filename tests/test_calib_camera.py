@@ -27,7 +27,8 @@ def truth(mini_rig):
 def result(truth):
     spec = BoardSpec()
     plane = render_view(truth, spec, spec.plane_pose(), supersample=2, seed=1)
-    views = [render_view(truth, spec, pose, supersample=2, seed=2 + k) for k, pose in enumerate(standard_views(spec))]
+    views = [render_view(truth, spec, pose, supersample=2, seed=2 + k)
+             for k, pose in enumerate(standard_views(spec))]
     return calibrate_camera(spec, views, plane)
 
 
@@ -44,13 +45,13 @@ def test_focal_length_within_half_a_percent(result, truth):
     K = result.camera.K
     assert abs(K[0, 0] / truth.K[0, 0] - 1) < 0.005
     assert abs(K[1, 1] / truth.K[1, 1] - 1) < 0.005
-    assert np.hypot(K[0, 2] - truth.K[0, 2], K[1, 2] - truth.K[1, 2]) < 8.0  # weakly constrained; the pose compensates
+    assert np.hypot(K[0, 2] - truth.K[0, 2], K[1, 2] - truth.K[1, 2]) < 8.0  # weakly constrained
     assert result.rms_px < 0.5 and result.views_used >= 8
 
 
 def test_pixel_to_plane_mapping_is_recovered(result, truth, mini_rig):
     assert np.linalg.norm(result.camera.center - truth.center) < 2.5
-    # at the session resolution (binning 4 of the calibration sensor) the mapping agrees to a fraction of a pixel
+    # at the session resolution (binning 4 of the calibration sensor): a fraction of a pixel
     want, valid = pixel_positions(truth, 128, 102)
     got, _ = pixel_positions(result.camera, 128, 102)
     err = np.linalg.norm(got - want, axis=-1)[valid]

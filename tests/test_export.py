@@ -231,9 +231,14 @@ def test_glb_header_and_chunks(tmp_path: Path) -> None:
 # ---- MaterialX -----------------------------------------------------------------------------------
 
 def test_mtlx_passes_materialx_validation(tmp_path: Path) -> None:
+    from dataclasses import replace
+
     import MaterialX as mx  # noqa: N813 (the package's own idiom)
 
-    out = export_maps(varied_maps(), "mtlx", tmp_path / "sample.mtlx")
+    maps = varied_maps()
+    mask = np.ones(maps.shape, bool)
+    mask[0, 0] = False
+    out = export_maps(replace(maps, mask=mask), "mtlx", tmp_path / "sample.mtlx")
     doc = mx.createDocument()
     mx.readFromXmlFile(doc, str(out))
     stdlib = mx.createDocument()
@@ -248,7 +253,7 @@ def test_mtlx_passes_materialx_validation(tmp_path: Path) -> None:
     assert shader is not None and shader.getNodeDef() is not None
     assert [m.getName() for m in doc.getMaterialNodes()] == ["M_sample"]
     for name in ("base_color", "specular_color", "specular_roughness", "specular_anisotropy",
-                 "specular_rotation", "normal"):
+                 "specular_rotation", "normal", "opacity"):
         assert shader.getInput(name).getConnectedNode() is not None, name
     for image in doc.getNodes("image"):
         file = image.getInputValue("file")
@@ -333,3 +338,8 @@ def test_unmeasured_texels_are_masked_out(tmp_path: Path) -> None:
     assert json.loads(manifest.read_text())["maps"]["mask"]["exr"]["file"] == "mask.exr"
     for source in ("exr", "png"):
         assert np.array_equal(load_texture_set(tmp_path / "tex", source).mask, mask)
+    from pipeline.export.materialx import load_mtlx_maps
+
+    export_maps(holed, "mtlx", tmp_path / "h.mtlx")
+    assert 'name="opacity"' in (tmp_path / "h.mtlx").read_text()
+    assert np.array_equal(load_mtlx_maps(tmp_path / "h.mtlx", maps.extent_mm).mask, mask)

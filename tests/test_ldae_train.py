@@ -18,7 +18,7 @@ TINY = [16, 16, 16, 16, 16, 16, 32, 32, 32, 32]
 
 def tiny_config(**kw) -> TrainConfig:
     base = dict(rig="mini", num_patterns=4, steps=40, lr=1e-3, lr_final=1e-4, batch_size=20,
-                hidden_widths=TINY, validation_size=200, mean_samples=400, pca_samples=600, bn_samples=200,
+                hidden_widths=TINY, validation_size=100, mean_samples=200, pca_samples=600, bn_samples=100,
                 report_every=10, validate_every=20, checkpoint_every=20, device="cpu")
     base.update(kw)
     return TrainConfig(**base)
@@ -109,3 +109,28 @@ def test_patterns_export_and_eval(tmp_path, mini_rig):
     # Noise hurts the linear decoder; the noiseless entry equals the 8-bit one.
     assert ev["l_auto"]["ldae_pinv"]["noise"]["0.05"] > ev["l_auto"]["ldae_pinv"]["noise"]["0"]
     assert ev["l_auto"]["ldae"]["noise"]["0"] == pytest.approx(ev["l_auto"]["ldae"]["uint8"])
+
+
+def test_rmsprop_update_rule():
+    """torch's RMSprop(alpha, eps, momentum) rule, written out in numpy (torch.optim itself
+    would import torch._dynamo, which is what the module avoids)."""
+    from pipeline.ldae.optim import RmsProp
+
+    rng = np.random.default_rng(4)
+    w0 = rng.normal(size=(5, 3))
+    grads = [rng.normal(size=(5, 3)) for _ in range(4)]
+    a = torch.tensor(w0, dtype=torch.float64, requires_grad=True)
+    opt = RmsProp([a], lr=1e-2, alpha=0.9, eps=1e-8, momentum=0.9)
+    w, v, buf = w0.copy(), np.zeros_like(w0), np.zeros_like(w0)
+    for g in grads:
+        a.grad = torch.tensor(g)
+        opt.step()
+        v = 0.9 * v + 0.1 * g * g
+        buf = 0.9 * buf + g / (np.sqrt(v) + 1e-8)
+        w = w - 1e-2 * buf
+    assert np.allclose(a.detach().numpy(), w, atol=1e-12)
+    state = opt.state_dict()
+    other = RmsProp([a], lr=5.0)
+    other.load_state_dict(state)
+    assert other.param_groups[0]["lr"] == 1e-2
+    assert torch.equal(other.state[0]["square_avg"], opt.state[0]["square_avg"])

@@ -104,8 +104,12 @@ def test_studio_self_test_under_xvfb(exe: Path, tmp_path: Path) -> None:
 
 
 def test_demo(exe: Path, tmp_path: Path) -> None:
-    res = frozen(exe, "demo", timeout=600, cwd=tmp_path)
+    """The whole chain frozen (capture, reconstruct, OLAT ground truth, renders, scores), small."""
+    out = tmp_path / "demo"
+    res = frozen(exe, "demo", "--out", str(out), "--sample", "glossy-checker", "--resolution", "8",
+                 "--binning", "8", timeout=600, cwd=tmp_path)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert (out / "report.json").is_file() and (out / "comparison.png").is_file()
 
 
 def test_cpu_build_leaves_out_what_it_does_not_use(exe: Path) -> None:

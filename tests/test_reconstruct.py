@@ -194,3 +194,26 @@ def test_bad_inputs_give_one_line_errors(patterns_session, tmp_path, capsys):
     (broken / "manifest.json").write_text(json.dumps(doc))
     assert main(["reconstruct", str(broken), "--out", str(tmp_path / "m")]) == 1
     assert "incomplete" in capsys.readouterr().err
+
+
+def test_calibration_scales_the_albedo(patterns_session, tmp_path, mini_rig):
+    import shutil
+
+    from pipeline.calibration.model import Calibration
+    from pipeline.reconstruct import reconstruct_session
+    from pipeline.svbrdf import load_maps
+
+    plain = load_maps(reconstruct_session(patterns_session, tmp_path / "plain"))
+    calibrated = tmp_path / "session"
+    shutil.copytree(patterns_session, calibrated)
+    cal = Calibration.new(mini_rig)
+    cal.albedo_scale = 0.5
+    cal.save(tmp_path / "calibration.json")
+    doc = json.loads((calibrated / "manifest.json").read_text())
+    doc["calibration"] = {"path": str(tmp_path / "calibration.json"), "sha256": ""}
+    (calibrated / "manifest.json").write_text(json.dumps(doc))
+    maps = load_maps(reconstruct_session(calibrated, tmp_path / "cal"))
+    m = maps.mask & plain.mask & (plain.rho_d.mean(-1) > 0.05)
+    ratio = np.median(maps.rho_d[m] / np.maximum(plain.rho_d[m], 1e-6))
+    assert 0.35 < ratio < 0.65  # the decoder is nonlinear, so only about half
+    assert maps.metadata["calibration"].endswith("calibration.json")

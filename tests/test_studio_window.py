@@ -196,7 +196,7 @@ def test_calibrate_panel_shows_a_calibration_and_refuses_another_rigs(window, qt
     panel = window.panels[Step.CALIBRATE]
     panel.load(path)
     assert window.state.calibration_path == path
-    assert window.state.step_state(Step.CALIBRATE) == StepState.DONE
+    assert window.state.steps[Step.CALIBRATE] == (StepState.ATTENTION, "colour, albedo calibrated")
     assert "albedo scale 1.2500" in panel.rows["albedo"][1].text()
     assert "1.100 0.000 0.000" in panel.rows["color"][1].text()
     assert panel.rows["albedo"][2].text() == "just now"

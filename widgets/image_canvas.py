@@ -54,8 +54,9 @@ class ImageCanvas(QWidget):
             p.setPen(QColor(190, 190, 190))
             p.drawText(self.rect().adjusted(8, 8, -8, -8),
                        Qt.AlignmentFlag.AlignCenter | Qt.TextFlag.TextWordWrap, self.placeholder)
-            return
-        p.drawImage(self.target(), self.image)
+        else:
+            p.drawImage(self.target(), self.image)
+        p.end()
 
     def mouseMoveEvent(self, event: QMouseEvent) -> None:
         self.hovered.emit(*self.pixel_at(event.position().toPoint()))

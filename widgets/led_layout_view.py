@@ -179,6 +179,7 @@ class LedLayoutView(QWidget):
         if self._image is None:
             p.setPen(QColor(200, 200, 200))
             p.drawText(self.rect(), Qt.AlignmentFlag.AlignCenter, "no rig")
+            p.end()
             return
         if self.title:
             p.setPen(QColor(230, 230, 230))
@@ -196,6 +197,7 @@ class LedLayoutView(QWidget):
             r = max(3, int(self._cell * t.width() / self._image.width()))
             p.setPen(QColor(0, 255, 255))
             p.drawRect(c.x() - r, c.y() - r, 2 * r, 2 * r)
+        p.end()
 
     def mouseMoveEvent(self, event: QMouseEvent) -> None:
         index = self.led_at(event.position().toPoint())

@@ -15,10 +15,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rig", default="kang2018-gt", help="built-in rig name or rig file")
     p.add_argument("--points", type=int, default=1000, help="points for the batched fitter")
     p.add_argument("--scipy-points", type=int, default=None,
-                   help="the first K of those also fitted by scipy (default: min(points, 60))")
+                   help="the first K of those also fitted by scipy (default: min(points, 60); 0: skip scipy)")
     p.add_argument("--noise", type=float, default=0.0, help="multiplicative noise sigma, e.g. 0.01")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--dtype", choices=("float32", "float64"), default="float32",
+                   help="precision of the batched fitter (default float32)")
     p.add_argument("--device-torch", dest="torch_device", default="cpu", help="cpu, cuda, auto")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=run)
@@ -96,36 +98,43 @@ def run(args: argparse.Namespace) -> int:
     n = len(keep)
     k = min(n, args.scipy_points if args.scipy_points is not None else 60)
 
-    fit_lumitexels(rig, lum[:16], pos[:16], device=device)  # warm up
+    dtype = getattr(torch, args.dtype)
+    fit_lumitexels(rig, lum[:16], pos[:16], device=device, dtype=dtype)  # warm up
     if device.startswith("cuda"):
         torch.cuda.synchronize()
     t0 = time.perf_counter()
-    result = fit_lumitexels(rig, lum, pos, device=device)
+    result = fit_lumitexels(rig, lum, pos, device=device, dtype=dtype)
     if device.startswith("cuda"):
         torch.cuda.synchronize()
     t_batched = time.perf_counter() - t0
     batched_all = _errors(truth, result.arrays(), result.residual)
-    sub = {kk: v[:k] for kk, v in truth.items()}
-    batched_sub = _errors(sub, result.take(slice(0, k)).arrays(), result.residual[:k])
-
-    scipy_fit, t_scipy, scipy_res = _scipy_fit(rig, lum[:k], pos[:k])
-    scipy_errs = _errors(sub, scipy_fit, scipy_res)
-    bps, sps = n / t_batched, k / t_scipy
-    report = {
-        "rig": rig.name, "num_leds": rig.num_leds, "device": device,
+    bps = n / t_batched
+    report: dict[str, Any] = {
+        "rig": rig.name, "num_leds": rig.num_leds, "device": device, "dtype": args.dtype,
         "threads": torch.get_num_threads(), "noise": args.noise, "seed": args.seed,
-        "points": n, "scipy_points": k,
-        "batched_points_per_s": bps, "scipy_points_per_s": sps, "speedup": bps / sps,
-        "batched_seconds_per_1m_points_extrapolated": 1e6 / bps,
-        "batched": batched_all, "batched_on_scipy_points": batched_sub, "scipy": scipy_errs,
+        "points": n, "scipy_points": k, "batched_points_per_s": bps,
+        "batched_seconds_per_1m_points_extrapolated": 1e6 / bps, "batched": batched_all,
     }
+    rows = [("batched (all points)", batched_all)]
+    if k > 0:
+        sub = {kk: v[:k] for kk, v in truth.items()}
+        batched_sub = _errors(sub, result.take(slice(0, k)).arrays(), result.residual[:k])
+        scipy_fit, t_scipy, scipy_res = _scipy_fit(rig, lum[:k], pos[:k])
+        scipy_errs = _errors(sub, scipy_fit, scipy_res)
+        sps = k / t_scipy
+        report.update({"scipy_points_per_s": sps, "speedup": bps / sps,
+                       "batched_on_scipy_points": batched_sub, "scipy": scipy_errs})
+        rows = [("batched (same points)", batched_sub), ("scipy", scipy_errs)]
     if args.json:
         print_json(report)
         return 0
-    print(f"{rig.name} ({rig.num_leds} LEDs), {device}, {report['threads']} threads, noise {args.noise}")
+    print(f"{rig.name} ({rig.num_leds} LEDs), {device}, {args.dtype}, {report['threads']} threads, "
+          f"noise {args.noise}")
     print(f"  batched: {bps:9.1f} points/s over {n} points  (1M points: ~{1e6 / bps / 60:.1f} min)")
-    print(f"  scipy  : {sps:9.2f} points/s over {k} points   speedup {bps / sps:.0f}x")
-    for name, errs in (("batched (same points)", batched_sub), ("scipy", scipy_errs)):
+    if k > 0:
+        print(f"  scipy  : {report['scipy_points_per_s']:9.2f} points/s over {k} points   "
+              f"speedup {report['speedup']:.0f}x")
+    for name, errs in rows:
         print(f"  {name:<22} median normal {errs['median_normal_deg']:.4f} deg, alpha rel "
               f"{errs['median_alpha_rel']:.4f}, rho_d abs {errs['median_rho_d_abs']:.5f}, "
               f"residual {errs['median_residual']:.5f}")

@@ -24,10 +24,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--olat-rig", default=None, help="rig whose LEDs OLAT samples (a subset of --rig)")
     p.add_argument("--binning", type=int, default=1, help="virtual camera binning (2 = half resolution)")
     p.add_argument("--seed", type=int, default=0, help="virtual camera noise seed")
+    p.add_argument("--sample-resolution", type=int, default=256, help="texels per side of a built-in sample")
     p.add_argument("--gain", type=float, default=1.0, help="sensor gain")
     p.add_argument("--exposure", type=float, default=None, help="longest exposure, s (default: metered)")
     p.add_argument("--ratio", type=float, default=8.0, help="exposure ratio between bracket frames")
     p.add_argument("--calibration", default=None, help="calibration.json whose camera model the session uses")
+    p.add_argument("--virtual-crosstalk", default=None, metavar="9 NUMBERS",
+                   help="virtual camera: true 3x3 colour mixing, row-major, comma separated (for "
+                   "calibration demos)")
+    p.add_argument("--virtual-response", type=float, default=1.0,
+                   help="virtual camera: true sensitivity relative to its nominal one (calibration demos)")
     p.add_argument("--realtime", action="store_true", help="virtual camera takes as long as its exposures")
     p.set_defaults(func=run)
 
@@ -63,8 +69,17 @@ def run(args: argparse.Namespace) -> int:
         binning, seed = args.binning, args.seed
         if not args.olat and not args.model:
             raise LumistageError("capture needs --model (or --olat)")
-    crig = open_capture_rig(rig, args.device, spec, binning=binning, seed=seed, gain=args.gain,
-                            sample_maps=sample_maps, realtime=args.realtime)
+    options = {}
+    if spec.kind == "virtual":
+        options = {"true_response": args.virtual_response,
+                   "true_color_matrix": _crosstalk(args.virtual_crosstalk)}
+        if args.resume:  # the virtual camera keeps the response it was created with
+            recorded = session.manifest["camera"]
+            options = {"true_response": recorded.get("true_response", 1.0),
+                       "true_color_matrix": recorded.get("true_color_matrix")}
+    crig = open_capture_rig(rig, args.device, spec, binning=binning, seed=seed, gain=args.gain, **options,
+                            sample_maps=sample_maps, realtime=args.realtime,
+                            sample_resolution=args.sample_resolution)
     try:
         cam = crig.camera
         if not args.resume:
@@ -87,6 +102,20 @@ def run(args: argparse.Namespace) -> int:
     finally:
         crig.close()
     return 0
+
+
+def _crosstalk(text: str | None):  # type: ignore[no-untyped-def]
+    import numpy as np
+
+    from pipeline.errors import LumistageError
+
+    if text is None:
+        return None
+    try:
+        m = np.array([float(v) for v in text.split(",")]).reshape(3, 3)
+    except ValueError:
+        raise LumistageError(f"--virtual-crosstalk {text!r}: expected 9 comma-separated numbers") from None
+    return m
 
 
 def _camera_model(calibration: str | None, rig, cam):  # type: ignore[no-untyped-def]

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import argparse
 
+# pipeline.demo's defaults, repeated so that `lumistage --help` does not import torch
+DEFAULT_SAMPLE, DEFAULT_RESOLUTION, DEFAULT_BINNING = "brushed-metal", 64, 2
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from pipeline.demo import DEFAULT_BINNING, DEFAULT_RESOLUTION, DEFAULT_SAMPLE
-
     p = subparsers.add_parser(
         "demo", help="capture, reconstruct and score a built-in sample on the virtual rig",
         description="On the virtual mini rig: capture a built-in sample under the shipped mini-16 patterns, "
@@ -33,13 +34,11 @@ def run(args: argparse.Namespace) -> int:
     from app.cli.common import torch_device
     from pipeline.demo import run_demo_steps
 
-    last = ""
     for ev in run_demo_steps(args.out, args.sample, model=args.model, resolution=args.resolution,
                              binning=args.binning, seed=args.seed, device=torch_device(args.torch_device)):
-        line = f"[{ev.stage}] {ev.done}/{ev.total} {ev.message}"
-        if ev.stage != last or ev.done == ev.total or ev.done % 50 == 0 or ev.stage in ("fit", "render"):
-            print(line, flush=True)
-        last = ev.stage
+        per_image = ev.message.startswith(("image ", "reading image"))
+        if not per_image or ev.done == ev.total or ev.done % 100 == 0:
+            print(f"[{ev.stage}] {ev.done}/{ev.total} {ev.message}", flush=True)
     from pipeline.demo import read_report
 
     rep = read_report(f"{args.out}/report.json")

@@ -22,6 +22,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", required=True, help="output params .npz")
     parser.add_argument("--saturation", type=float, default=None,
                         help="lumitexel value from which entries count as clipped (left out)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch CPU threads (default: torch's choice; 1 is best on a busy machine)")
     add_device_option(parser)
     parser.set_defaults(func=run)
 
@@ -70,6 +72,8 @@ def run(args: argparse.Namespace) -> int:
     except LumistageError as exc:
         raise LumistageError(f"{args.lumitexels}, {args.positions}: {exc}") from None
     device = torch_device(args.torch_device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     result = fit_lumitexels(rig, lum, pos, device=device, saturation=args.saturation)
     dt = time.perf_counter() - t0

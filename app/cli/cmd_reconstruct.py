@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 
+DEFAULT_CHUNK_PIXELS = 2048  # pipeline.reconstruct's, repeated so that `--help` does not import torch
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from pipeline.reconstruct import DEFAULT_CHUNK_PIXELS
-
     p = subparsers.add_parser(
         "reconstruct", help="decode and fit a session into SVBRDF maps",
         description="Read a capture session (and its calibration), decode every needed pixel's RGB "

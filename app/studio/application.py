@@ -6,8 +6,14 @@ import sys
 
 from PySide6.QtWidgets import QApplication
 
+# Python hands the GIL over every 5 ms by default; the GUI thread re-takes it on every call
+# into Qt, so while workers run Python code each event waits up to that long, several times.
+# 1 ms keeps the GUI responsive at a small cost to the workers' throughput (docs/studio.md).
+GIL_SWITCH_INTERVAL_S = 0.001
+
 
 def qt_app() -> QApplication:
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     app = QApplication.instance()
     if app is None:
         app = QApplication(sys.argv[:1])

@@ -38,6 +38,30 @@ log = logging.getLogger("lumistage.studio")
 LOGGERS = ("lumistage", "pipeline")  # the studio's and the pipeline's loggers
 
 
+# Imported once on a worker right after the window opens: importing torch and the pipeline
+# stages takes seconds of Python, and doing it during the first capture or reconstruction
+# would hold the interpreter (and its import lock) while the user watches a progress bar.
+WARM_UP_MODULES = ("torch", "pipeline.lumitexel", "pipeline.ldae.modelio", "pipeline.acquisition.capture",
+                   "pipeline.acquisition.virtual_camera", "pipeline.reconstruct", "pipeline.render",
+                   "pipeline.metrics", "pipeline.export")
+
+
+def warm_up(token) -> list[str]:
+    """Worker job: import the heavy pipeline modules; returns those this build lacks."""
+    import importlib
+
+    from app.studio.parts import has_part
+
+    missing = []
+    for name in WARM_UP_MODULES:
+        token.checkpoint()
+        if has_part(name):
+            importlib.import_module(name)
+        else:
+            missing.append(name)
+    return missing
+
+
 def build_panels(ctx: StudioContext) -> dict[Step, Panel]:
     from app.studio.panels.calibrate_panel import CalibratePanel
     from app.studio.panels.capture_panel import CapturePanel
@@ -149,6 +173,7 @@ class MainWindow(QMainWindow):
             self.restoreGeometry(geometry)
         self.step_list.setCurrentRow(0)
         self.statusBar().showMessage("ready")
+        self.ctx.run("warm-up", warm_up, on_return=self._warmed_up, context="Starting")
         # start on the remembered rig, connected to the virtual rig by default
         rig_panel = self.panels[Step.RIG]
         QTimer.singleShot(0, lambda: rig_panel.select_rig(self.settings.get("rig")))
@@ -256,6 +281,10 @@ class MainWindow(QMainWindow):
             self.session_label.setText(f"<b>Session:</b> {folder.name} &nbsp; <small>{folder}</small>")
             self.remember_session(folder)
         self.setWindowTitle(f"Lumistage studio — {self.state.session_name}")
+
+    def _warmed_up(self, missing: list[str]) -> None:
+        if missing:
+            log.warning("this build lacks %s: the panels that need them say so", ", ".join(missing))
 
     # -- errors and jobs ---------------------------------------------------------------
     def show_error(self, rep: ErrorReport) -> None:

@@ -21,7 +21,7 @@ from PySide6.QtCore import QElapsedTimer, QEventLoop, QTimer
 
 from app.studio.session_state import Step, StepState
 
-STEP_NAMES = ("connect to the virtual rig", "load the shipped model mini-16",
+STEP_NAMES = ("connect to the virtual rig", "calibrate the camera", "load the shipped model mini-16",
               "upload and verify the patterns", "preview one photograph", "capture a small session",
               "reconstruct the maps",
               "compare with the ground truth", "export")
@@ -132,7 +132,8 @@ class ClickThrough:
         stall, busy = self.heart.worst_ms, self.heart.worst_busy_ms
         self.heart.worst_ms = max(stall0, stall)
         self.heart.worst_busy_ms = max(busy0, busy)
-        took = f"[{time.monotonic() - t0:.1f} s; GUI thread: longest stall {stall} ms, longest busy {busy} ms]"
+        took = (f"[{time.monotonic() - t0:.1f} s; GUI thread: longest stall {stall} ms, "
+                f"longest busy {busy} ms]")
         self.results.append((name, ok, f"{why} {took}"))
         print(f"{'ok  ' if ok else 'FAIL'} {name}: {why} {took}", flush=True)
         return ok
@@ -169,6 +170,9 @@ def run_self_test(out_dir: str, binning: int = 4) -> int:
         ct.step(Step.RIG, "connect to the virtual rig", lambda: None, 30,
                 lambda: st.step_state(Step.RIG) == StepState.DONE)
         ct.screenshot(Step.RIG)
+        ct.step(Step.CALIBRATE, "calibrate the camera", lambda: p[Step.CALIBRATE].run_calibration("camera"),
+                120,
+                lambda: st.calibration_path is not None)
         ct.screenshot(Step.CALIBRATE)
         if ct.step(Step.PATTERNS, "load the shipped model mini-16", lambda: p[Step.PATTERNS].load("mini-16"),
                    60, lambda: st.model is not None):

@@ -33,3 +33,16 @@ class Camera(Protocol):
         """What the session manifest records about this camera (kind, model, settings)."""
 
     def close(self) -> None: ...
+
+
+def __getattr__(name: str) -> Any:
+    """``OpenCvCamera`` and ``VirtualCamera`` are importable from here too (loaded on first use)."""
+    if name == "OpenCvCamera":
+        from pipeline.acquisition.opencv_camera import OpenCvCamera
+
+        return OpenCvCamera
+    if name == "VirtualCamera":
+        from pipeline.acquisition.virtual_camera import VirtualCamera
+
+        return VirtualCamera
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -56,6 +56,9 @@ class OpenCvCamera:
         self.manual_exposure = bool(self._cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1 if self.backend == "V4L2"
                                                   else 0.25))
         self._exposure: float | None = None
+        # The pixel-to-plane model: none is known for a bare webcam; set it from a calibration
+        # (PinholeCamera.resized to this camera's size) before creating a session.
+        self.model: Any = None
         frame = self._read()
         self.height, self.width = frame.shape[:2]
 

@@ -113,6 +113,9 @@ class Session:
             raise LumistageError(f"{folder}: already holds a session (use --resume to finish it)")
         if kind not in KINDS:
             raise LumistageError(f"session kind must be one of {KINDS}, got {kind!r}")
+        if not isinstance(camera_model, PinholeCamera):
+            raise LumistageError("a session needs the camera's pixel-to-plane model (calibrate the camera, "
+                                 "or use the rig file's camera)")
         (folder / "images").mkdir(parents=True, exist_ok=True)
         atomic_write_json(folder / "rig.json", rig.source)
         doc: dict[str, Any] = {

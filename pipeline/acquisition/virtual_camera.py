@@ -158,7 +158,8 @@ class VirtualCamera:
     def describe(self) -> dict[str, Any]:
         return {"kind": self.kind, "width": self.width, "height": self.height, "binning": self.binning,
                 "gain": self.gain, "counts_per_unit_s": self.counts_per_unit_s, "seed": self.seed,
-                "noise": vars(self.noise), "sample": self.sample.metadata.get("sample", "")}
+                "noise": vars(self.noise), "sample": self.sample.metadata.get("sample", ""),
+                "true_color_matrix": self._mix.tolist(), "true_response": self._true_response}
 
     def close(self) -> None:
         self._md = self._ms = np.empty((0, 0), np.float32)

@@ -154,7 +154,7 @@ def build_gltf(maps: SvbrdfMaps, name: str, png_bits: int = 16, embed_images: bo
         "extras": {"lumistage": {
             "brdf": "rho_d/pi + rho_s D F G / (4 cos_i cos_o), anisotropic GGX, Schlick F0 = 0.04",
             "mapping": "docs/export.md", "extent_mm": list(maps.extent_mm),
-            "png_bits": png_bits}},
+            "png_bits": png_bits, "source": maps.metadata}},
     }
     doc: dict[str, Any] = {
         "asset": {"version": "2.0", "generator": "Lumistage export"},

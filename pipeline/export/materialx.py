@@ -8,6 +8,7 @@
                                   nearest-texel filtered
     specular_IOR = 1.5            F0 = 0.04, as Lumistage's Schlick F0
     normal                        normalmap node of an (n + 1) / 2 EXR, OpenGL (+Y) convention
+    opacity                       the maps' mask (RGB), only when some texels hold no measurement
 
 The textures are written beside the .mtlx as ``<stem>_<map>.exr`` and referenced by file
 name, so the folder moves as a whole. Apply the material to geometry whose u runs along the
@@ -51,9 +52,13 @@ def mtlx_textures(maps: SvbrdfMaps) -> dict[str, np.ndarray]:
     """The EXR images the document references, linear float."""
     axis, a_major, a_minor = major_axis(maps.normal, maps.tangent, maps.alpha_x, maps.alpha_y)
     rough, aniso = mtlx_roughness_anisotropy(a_major, a_minor)
-    return {"base_color": maps.rho_d, "specular_color": maps.rho_s, "roughness": rough,
-            "anisotropy": aniso, "rotation": mtlx_rotation(axis),
-            "normal": (np.asarray(maps.normal, dtype=np.float64) + 1) / 2}
+    out = {"base_color": maps.rho_d, "specular_color": maps.rho_s, "roughness": rough,
+           "anisotropy": aniso, "rotation": mtlx_rotation(axis),
+           "normal": (np.asarray(maps.normal, dtype=np.float64) + 1) / 2}
+    if maps.mask is not None and not bool(np.all(maps.mask)):
+        # three equal channels: a one-channel file read as color3 would give (m, 0, 0)
+        out["opacity"] = np.repeat(maps.mask[..., None].astype(np.float32), 3, axis=-1)
+    return out
 
 
 def _safe_name(text: str) -> str:
@@ -77,7 +82,10 @@ def build_mtlx(name: str, files: dict[str, str]) -> ET.Element:
         ET.SubElement(el, "input", {"name": "vaddressmode", "type": "string", "value": "clamp"})
         ET.SubElement(el, "input", {"name": "filtertype", "type": "string", "value": filt})
 
-    for inp, (texture, mtype, cs, filt) in _IMAGE_INPUTS.items():
+    inputs = dict(_IMAGE_INPUTS)
+    if "opacity" in files:
+        inputs["opacity"] = ("opacity", "color3", None, "closest")
+    for inp, (texture, mtype, cs, filt) in inputs.items():
         image(f"{ident}_{inp}", texture, mtype, cs, filt)
     image(f"{ident}_normal_texture", "normal", "vector3", None, "linear")
     nm = ET.SubElement(root, "normalmap", {"name": f"{ident}_normalmap", "type": "vector3"})
@@ -93,7 +101,7 @@ def build_mtlx(name: str, files: dict[str, str]) -> ET.Element:
     value("metalness", "float", "0")
     value("specular", "float", "1")
     value("specular_IOR", "float", f"{IOR:g}")
-    for inp, (_, mtype, _cs, _f) in _IMAGE_INPUTS.items():
+    for inp, (_, mtype, _cs, _f) in inputs.items():
         ET.SubElement(shader, "input", {"name": inp, "type": mtype, "nodename": f"{ident}_{inp}"})
     ET.SubElement(shader, "input", {"name": "normal", "type": "vector3", "nodename": f"{ident}_normalmap"})
     mat = ET.SubElement(root, "surfacematerial", {"name": f"M_{ident}", "type": "material"})
@@ -165,9 +173,10 @@ def load_mtlx_maps(path: str | Path, extent_mm: tuple[float, float, float, float
     n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
     a_t, a_b = mtlx_alphas(texture("specular_roughness"), texture("specular_anisotropy"))
     phi = mtlx_axis_angle(texture("specular_rotation"))
+    mask = texture("opacity")[..., 0] > 0.5 if "opacity" in inputs else None
     maps = SvbrdfMaps(normal=n.astype(np.float32), tangent=axis_from_angle(phi, n).astype(np.float32),
                       alpha_x=a_t.astype(np.float32), alpha_y=a_b.astype(np.float32),
                       rho_d=rho_d.astype(np.float32), rho_s=rho_s.astype(np.float32),
-                      extent_mm=extent_mm)
+                      extent_mm=extent_mm, mask=mask)
     maps.validate(str(path))
     return maps

@@ -34,9 +34,10 @@ TEXTURE_SET_VERSION = 1
 MANIFEST = "textures.json"
 
 CONVENTIONS = {
-    "uv": "u along +x (image right), v along +y (image up); row 0 of every file is the back edge "
-          "(max y). glTF/DirectX-style loaders with the UV origin at the top-left read the files "
-          "as they are; MaterialX/OpenGL-style with the origin at the bottom-left too (they flip).",
+    "orientation": "the sample seen from above: row 0 of every file is the back edge (max y), "
+                   "column 0 the left edge (min x); image right = +x, image up = +y",
+    "uv": "map u to +x and image-up to +y: glTF (v down the image) and MaterialX/OpenGL (v up "
+          "the image) loaders both read these files the right way up",
     "tangent_space": "T = +x, B = +y, N = +z of the sample plane; since the sample is flat the "
                      "tangent-space and world-space normals are the same vector",
     "normal_map": "OpenGL convention (+Y up, 'Y+' / green up); DirectX tools must invert green",
@@ -109,7 +110,7 @@ def export_texture_set(maps: SvbrdfMaps, folder: str | Path, png_bits: int = 16)
     h, w = maps.shape
     doc = {"format": TEXTURE_SET_FORMAT, "version": TEXTURE_SET_VERSION, "size": [w, h],
            "extent_mm": list(maps.extent_mm), "png_bits": png_bits, "conventions": CONVENTIONS,
-           "maps": entries, "source": maps.metadata.get("source", {})}
+           "maps": entries, "source": maps.metadata}
     manifest = folder / MANIFEST
     write_bytes_atomic(manifest, (json.dumps(doc, indent=2) + "\n").encode("utf-8"))
     return manifest

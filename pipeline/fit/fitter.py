@@ -25,7 +25,7 @@ from pipeline.lumitexel import RigTensors
 from pipeline.rig import Rig
 
 DEFAULT_ALPHA = 0.1  # roughness reported where it is undetermined (dark, no specular lobe)
-CHUNK_ELEMENTS = 1 << 19  # points x LEDs per chunk: ~100 MB of temporaries on the CPU
+CHUNK_ELEMENTS = 1 << 20  # points x LEDs per chunk: ~200 MB of temporaries
 DARK_RATIO = 1e-3  # darker than a flat ρd = 0.001 diffuse point at the same place: DARK
 NO_SPECULAR_SHARE = 1e-3
 GRAZING_COS = 0.1
@@ -247,18 +247,21 @@ def fit_lumitexels(
     cancel: Callable[[], bool] | None = None,
     settings: LmSettings | None = None,
     saturation: float | None = None,
+    dtype: torch.dtype = torch.float32,
 ) -> FitResult:
     """Fit every lumitexel (N, c) grey or (N, 3, c) RGB seen at ``positions`` (N, 3) mm.
 
     ``saturation``: lumitexel value at and above which entries count as clipped (left out
     and flagged); without it a plateau of >= 3 entries at the maximum counts as clipped.
+    ``dtype``: float32 (default, fast) or float64 (about twice the time; resolves the
+    lobe-tail ambiguities of noise-free data further, see docs/fitting.md).
     Raises CancelledError when ``cancel()`` turns true.
     """
     lum = _as_tensor(lumitexels, "lumitexels")
     pos = _as_tensor(positions, "positions")
     check_inputs(rig, lum, pos)
     settings = settings or LmSettings()
-    rig_t = RigTensors.from_rig(rig, device, torch.float32)
+    rig_t = RigTensors.from_rig(rig, device, dtype)
     n = int(lum.shape[0])
     step = max(16, CHUNK_ELEMENTS // rig.num_leds)
     parts = []
@@ -266,10 +269,10 @@ def fit_lumitexels(
         if cancel is not None and cancel():
             raise CancelledError("fitting cancelled")
         sl = slice(start, min(n, start + step))
-        rgb = lum[sl].to(device=device, dtype=torch.float32)
+        rgb = lum[sl].to(device=device, dtype=dtype)
         rgb = rgb.unsqueeze(1) if rgb.ndim == 2 else rgb
         with torch.no_grad():
-            parts.append(_fit_chunk(rig_t, rgb, pos[sl].to(device=device, dtype=torch.float32),
+            parts.append(_fit_chunk(rig_t, rgb, pos[sl].to(device=device, dtype=dtype),
                                     settings, saturation, cancel))
         if progress is not None:
             progress(sl.stop, n)

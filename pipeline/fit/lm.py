@@ -27,7 +27,7 @@ class LmSettings:
     alpha_min: float = 0.005
     alpha_max: float = 0.6
     normal_z_min: float = 0.02  # the normal stays in the upper hemisphere (θ <= 88.9°)
-    max_iterations: int = 60
+    max_iterations: int = 40
     ftol: float = 1e-5  # converged when an accepted step lowers the cost by less than this (relative)
     xtol: float = 1e-4  # ... or moves every parameter by less than this (rad, ln α)
     lambda_init: float = 1e-2
@@ -95,8 +95,9 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
     wgeo, wy = geo, y
     eye = torch.eye(NUM_PARAMS, dtype=dt, device=dev)
     yy = torch.sum(y * y, dim=-1)
-    # a point that fits to float precision is done
-    state.converged |= state.cost <= 1e-10 * yy
+    # a point that fits to (about) the float precision is done
+    exact = (100.0 * torch.finfo(dt).eps) ** 2
+    state.converged |= state.cost <= exact * yy
 
     for _ in range(settings.max_iterations):
         if cancel is not None and cancel():
@@ -160,6 +161,6 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
 
         small = (gain <= settings.ftol * ws.cost) | (moved <= settings.xtol)
         done = (accept & small) | (reject & (lam[work] > settings.lambda_max))
-        done |= accept & (cost_t <= 1e-10 * yy[work])
+        done |= accept & (cost_t <= exact * yy[work])
         state.converged[work[done]] = True
     return state

@@ -96,30 +96,32 @@ def evaluate(geo: PointGeometry, frame: torch.Tensor, alpha_x: torch.Tensor, alp
     ax2 = (alpha_x * alpha_x).unsqueeze(-1)
     ay2 = (alpha_y * alpha_y).unsqueeze(-1)
 
-    lit = (wz > 0) & (hz > 0)
+    lit_i = (wz > 0).to(frame.dtype)
+    lit = lit_i * (hz > 0).to(frame.dtype)
     fl = geo.led_factor * vis_o
     md = fl * torch.clamp(wz, min=0) * (1.0 / math.pi)
 
     s = hx * hx / ax2 + hy * hy / ay2 + hz * hz
-    d = 1.0 / (math.pi * (alpha_x * alpha_y).unsqueeze(-1) * s * s)
-    wz2 = torch.clamp(wz * wz, min=_EPS)
+    d = (1.0 / math.pi) / ((alpha_x * alpha_y).unsqueeze(-1) * s * s)
+    # below the horizon the lobe is masked out; the clamp only keeps the arithmetic finite
+    wz_c = torch.clamp(wz, min=1e-6)
+    wz2 = wz_c * wz_c
     a2i = (ax2 * wx * wx + ay2 * wy * wy) / wz2
     g1i, kgi = _smith_g1(a2i)
     woz2 = torch.clamp(cos_o * cos_o, min=_EPS)
     a2o = (ax2.squeeze(-1) * wol[:, 0] ** 2 + ay2.squeeze(-1) * wol[:, 1] ** 2) / woz2
     g1o, kgo = _smith_g1(a2o)
     point = (g1o / (4.0 * torch.clamp(cos_o, min=_EPS))).unsqueeze(-1)
-    ms = torch.where(lit, fl * geo.fresnel * d * g1i * point, torch.zeros_like(fl))
+    ms = (fl * lit) * geo.fresnel * d * g1i * point
     if rho_d is None or rho_s is None:
         return Terms(md, ms)
 
     # ∂ln(spec)/∂ω_k: from D through h, from G1(ωi) through ωi, from G1(ωo)/cos_o (per point)
     u = 4.0 / s
     inv_ax2, inv_ay2 = 1.0 / ax2, 1.0 / ay2
-    wz_safe = torch.where(wz > 0, wz, torch.ones_like(wz))
     gi = 2.0 * kgi
-    dls_x = u * hy * hz * (1.0 - inv_ay2) + gi * wy / wz_safe * (ay2 + a2i)
-    dls_y = u * hx * hz * (inv_ax2 - 1.0) - gi * wx / wz_safe * (ax2 + a2i)
+    dls_x = u * hy * hz * (1.0 - inv_ay2) + gi * wy / wz_c * (ay2 + a2i)
+    dls_y = u * hx * hz * (inv_ax2 - 1.0) - gi * wx / wz_c * (ax2 + a2i)
     dls_z = u * hx * hy * (inv_ay2 - inv_ax2) + gi * wx * wy * (ax2 - ay2) / wz2
     ox, oy, oz = wol.unbind(-1)
     oz_safe = torch.where(oz > 0, oz, torch.ones_like(oz))
@@ -134,7 +136,7 @@ def evaluate(geo: PointGeometry, frame: torch.Tensor, alpha_x: torch.Tensor, alp
     dls_ay = u * hy * hy * inv_ay2 - 1.0 + gi * ay2 * wy * wy / wz2 + (go * ay2p * oy * oy / woz2
                                                                        ).unsqueeze(-1)
     spec = ms * rho_s.unsqueeze(-1)
-    diff = fl * (wz > 0).to(fl.dtype) * (rho_d.unsqueeze(-1) / math.pi)
+    diff = fl * lit_i * (rho_d.unsqueeze(-1) / math.pi)
     jac = torch.stack([
         spec * (dls_x + dpo_x.unsqueeze(-1)) - diff * wy,
         spec * (dls_y + dpo_y.unsqueeze(-1)) + diff * wx,

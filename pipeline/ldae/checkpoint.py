@@ -12,6 +12,7 @@ import torch
 from pipeline.errors import FileFormatError, LumistageError
 from pipeline.ldae.config import TrainConfig
 from pipeline.ldae.model import LdaeNet
+from pipeline.ldae.optim import RmsProp
 from pipeline.ldae.modelio import atomic_write_bytes, atomic_write_json, read_tensors, tensors_to_bytes
 from pipeline.rig import Rig
 
@@ -19,7 +20,7 @@ CHECKPOINT_FORMAT = "lumistage-ldae-checkpoint"
 CHECKPOINT_VERSION = 1
 
 
-def save_checkpoint(folder: Path, net: LdaeNet, optimizer: torch.optim.Optimizer, rig: Rig,
+def save_checkpoint(folder: Path, net: LdaeNet, optimizer: RmsProp, rig: Rig,
                     config: TrainConfig, *, step: int, best: float, stream_state: torch.Tensor,
                     noise_state: torch.Tensor) -> None:
     tensors: dict[str, torch.Tensor] = {f"model.{k}": v for k, v in net.state_dict().items()}
@@ -39,7 +40,7 @@ def save_checkpoint(folder: Path, net: LdaeNet, optimizer: torch.optim.Optimizer
         "sha256": hashlib.sha256(blob).hexdigest()})
 
 
-def load_checkpoint(folder: Path, net: LdaeNet, optimizer: torch.optim.Optimizer, rig: Rig
+def load_checkpoint(folder: Path, net: LdaeNet, optimizer: RmsProp, rig: Rig
                     ) -> dict[str, Any]:
     """Restore net and optimizer in place; returns step, best and the random states."""
     path = folder / "state.json"

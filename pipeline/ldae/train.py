@@ -32,6 +32,7 @@ from pipeline.ldae.config import TrainConfig
 from pipeline.ldae.loss import l_auto_per_sample, total_loss
 from pipeline.ldae.model import LdaeArchitecture, LdaeNet
 from pipeline.ldae.modelio import atomic_write_bytes, atomic_write_json, save_model
+from pipeline.ldae.optim import RmsProp
 from pipeline.rig import Rig, load_rig
 from pipeline.synthesis import LumitexelStream, fixed_set
 
@@ -139,10 +140,10 @@ def validation_l_auto(net: LdaeNet, data: torch.Tensor, quantize: bool, batch: i
     return total / data.shape[0]
 
 
-def _make_optimizer(net: LdaeNet, config: TrainConfig) -> torch.optim.Optimizer:
+def _make_optimizer(net: LdaeNet, config: TrainConfig) -> RmsProp:
     params = [p for p in net.parameters() if p.requires_grad]
-    return torch.optim.RMSprop(params, lr=config.lr, alpha=config.rms_decay, eps=config.rms_eps,
-                               momentum=config.momentum)
+    return RmsProp(params, lr=config.lr, alpha=config.rms_decay, eps=config.rms_eps,
+                   momentum=config.momentum)
 
 
 def _read_metrics(path: Path, up_to_step: int) -> list[dict[str, Any]]:

@@ -72,6 +72,7 @@ class Panel(QWidget):
         self.hint.setTextFormat(Qt.TextFormat.RichText)
         self.notice = QLabel("")
         self.notice.setWordWrap(True)
+        self.notice.setTextFormat(Qt.TextFormat.RichText)
         self.notice.setVisible(False)
         self.notice.setFrameShape(QFrame.Shape.StyledPanel)
         self.body = QVBoxLayout()

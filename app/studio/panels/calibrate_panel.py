@@ -22,7 +22,7 @@ from PySide6.QtWidgets import (
     QPushButton,
 )
 
-from app.studio.panels.base import Panel
+from app.studio.panels.base import Panel, ProgressWithEta
 from app.studio.parts import has_part
 from app.studio.session_state import Step, StepState
 
@@ -52,9 +52,11 @@ def age_text(when: dt.datetime | None) -> str:
 class CalibratePanel(Panel):
     step = Step.CALIBRATE
     title = "2. Calibrate"
-    help_text = ("Calibrate the camera, colour, albedo scale and LED power. Each result is kept in "
-                 "<code>calibration.json</code> with its date. On the virtual rig calibration is "
-                 "optional: without one the rig file's nominal values are used.")
+    help_text = ("Calibrate in this order: camera, colour, albedo scale, LED power. Each <b>Run</b> "
+                 "photographs its target (the virtual rig renders ChArUco boards, a ColorChecker and a "
+                 "diffuse patch) and updates <code>calibration.json</code>; later sessions record it and "
+                 "reconstruction applies it. Optional on the virtual rig: without it the rig file's "
+                 "nominal values are used.")
 
     def __init__(self, ctx, parent=None) -> None:
         super().__init__(ctx, parent)
@@ -78,6 +80,7 @@ class CalibratePanel(Panel):
             grid.setColumnStretch(2, 1)
             run.clicked.connect(lambda _c=False, k=kind: self.run_calibration(k))
             self.rows[kind] = (run, result, age)
+        self.progress = ProgressWithEta()
         self.details = QPlainTextEdit()
         self.details.setReadOnly(True)
         self.details.setPlaceholderText("the loaded calibration's contents")
@@ -86,6 +89,7 @@ class CalibratePanel(Panel):
         r.addWidget(self.path_label, 1)
         self.body.addLayout(r)
         self.body.addWidget(box)
+        self.body.addWidget(self.progress)
         self.body.addWidget(self.details, 1)
         self.load_button.clicked.connect(self._browse)
         self._check_available()
@@ -96,20 +100,15 @@ class CalibratePanel(Panel):
                              "missing. Captures use the rig file's nominal camera, colour and LED power.",
                              "missing")
             self.load_button.setEnabled(False)
-        runner = self._runner()
-        for run, _r, _a in self.rows.values():
-            run.setEnabled(runner is not None)
-            if runner is None:
-                run.setToolTip("Running calibrations from the studio is not available in this build "
-                               "(no pipeline.calibration.run); use lumistage calibrate, then Load")
+            for run, _r, _a in self.rows.values():
+                run.setEnabled(False)
 
-    @staticmethod
-    def _runner():
-        if has_part("pipeline.calibration.run"):
-            import pipeline.calibration.run as run
-
-            return getattr(run, "run_calibration", None)
-        return None
+    def calibration_file(self) -> Path:
+        """Where results go: the loaded calibration.json, else one per rig under the sessions folder."""
+        if self.state.calibration_path is not None:
+            return self.state.calibration_path
+        rig = self.state.rig.name if self.state.rig is not None else "rig"
+        return Path(self.ctx.settings.get("sessions_root")) / "calibration" / rig / "calibration.json"
 
     def _browse(self) -> None:
         path, _ = QFileDialog.getOpenFileName(self, "calibration.json", "", "Calibration (*.json)")
@@ -132,7 +131,12 @@ class CalibratePanel(Panel):
         self.path_label.setText(str(path))
         self.show_results(cal)
         self.details.setPlainText(Path(path).read_text(encoding="utf-8")[:20000])
-        self.mark(StepState.DONE, f"{Path(path).name}, {age_text(parse_utc(cal.updated_utc))}")
+        parts = {"camera": cal.camera is not None, "colour": bool(cal.color_info),
+                 "albedo": bool(cal.albedo_info), "LEDs": cal.led_power is not None}
+        done = [k for k, v in parts.items() if v]
+        note = ("all four calibrated" if len(done) == len(parts) else
+                f"{', '.join(done)} calibrated" if done else "nothing calibrated yet")
+        self.mark(StepState.DONE if len(done) == len(parts) else StepState.ATTENTION, note)
 
     def show_results(self, cal) -> None:
         """One line per calibration: its result and its age."""
@@ -184,15 +188,71 @@ class CalibratePanel(Panel):
         after = "".join(cell(c) for c in ref)
         return f"<br>before {before} &nbsp; after {after}"
 
-    def run_calibration(self, kind: str) -> None:
-        runner = self._runner()
-        if runner is None:
-            from app.studio.errors import ErrorReport
+    def run_calibration(self, kind: str, session_folder: Path | None = None) -> None:
+        """Run one calibration on a worker. On a real rig colour/albedo/LEDs ask for the target's
+        session; the virtual rig photographs its own targets."""
+        from app.studio import calibration_jobs as jobs
+        from app.studio.errors import ErrorReport
 
-            self.ctx.sink.report_message(ErrorReport(
-                "Calibrate", f"running the {kind} calibration from the studio is not available in this "
-                "build (no pipeline.calibration.run); run lumistage calibrate and load its calibration.json"))
+        st = self.state
+        if st.rig is None:
+            self.ctx.sink.report_message(ErrorReport("Calibrate", "load a rig first (step 1)"))
             return
+        cal_path = self.calibration_file()
+        cal_path.parent.mkdir(parents=True, exist_ok=True)
+        if kind == "camera":
+            images = plane = None
+            if st.virtual is None:
+                folder = QFileDialog.getExistingDirectory(self, "Folder of ChArUco photographs")
+                plane_file, _ = QFileDialog.getOpenFileName(self, "Photograph of the board on the plane")
+                if not folder or not plane_file:
+                    return
+                images, plane = Path(folder), Path(plane_file)
+            args = (jobs.camera_job, st.rig, cal_path, images, plane)
+        else:
+            if st.virtual is None and session_folder is None:
+                folder = QFileDialog.getExistingDirectory(self, f"Session of the {kind} target")
+                if not folder:
+                    return
+                session_folder = Path(folder)
+            if st.virtual is not None and st.client is None:
+                self.ctx.sink.report_message(ErrorReport("Calibrate", "connect to the virtual rig first"))
+                return
+            patterns = st.model.patterns_uint8() if st.model is not None else _flat_patterns(st.rig)
+            args = (jobs.target_session_job, kind, st.rig, st.client, st.virtual, patterns, cal_path,
+                    session_folder)
+        for run, _r, _a in self.rows.values():
+            run.setEnabled(False)
+        self.progress.begin(1, kind)
+        self.mark(StepState.RUNNING, f"calibrating {kind}")
+        self.ctx.run(f"calibrate {kind}", *args, on_yield=self._progress,
+                     on_return=lambda cal: self._calibrated(kind, cal_path),
+                     on_error=lambda _e: self.mark(StepState.ATTENTION, f"{kind} calibration failed"),
+                     on_cancel=lambda: self.mark(StepState.ATTENTION, f"{kind} calibration cancelled"),
+                     on_finish=self._finished, context=f"{kind.capitalize()} calibration")
+
+    def _progress(self, value) -> None:
+        if isinstance(value, tuple) and len(value) >= 2:
+            self.progress.report(int(value[0]), int(value[1]), str(value[2]) if len(value) > 2 else "")
+
+    def _calibrated(self, kind: str, path: Path) -> None:
+        log.info("%s calibration written to %s", kind, path)
+        self.progress.end(f"{kind} calibration written to {path}")
+        self.load(path)
+
+    def _finished(self) -> None:
+        for run, _r, _a in self.rows.values():
+            run.setEnabled(True)
+
+
+def _flat_patterns(rig):
+    """Without a model, the targets are photographed under every LED at once (and half of them)."""
+    import numpy as np
+
+    full = np.full(rig.num_leds, 255, np.uint8)
+    half = full.copy()
+    half[1::2] = 0
+    return np.stack([full, half])
 
 
 def parse_utc(text: str) -> dt.datetime | None:

@@ -234,7 +234,7 @@ class PreviewPanel(Panel):
         self.compare_button.setEnabled(self.truth is not None)
         self.compare_label.setText("ground truth found: press Compare" if self.truth is not None else
                                    "no ground truth: the comparison needs a virtual-camera session")
-        self.mark(StepState.DONE, f"{Path(folder).name}")
+        self.mark(StepState.DONE, f"showing {Path(folder).parent.name}/{Path(folder).name}")
 
     def _find_truth(self, folder: Path):
         """The session's ground truth: the maps folder's session, or the one the studio has open."""

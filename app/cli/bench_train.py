@@ -1,0 +1,37 @@
+"""``lumistage bench train``: L-DAE training samples per second and the share spent in synthesis."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="training samples/s and the synthesis share of a step")
+    p.add_argument("--rig", action="append", help="rig(s) (default: mini and kang2018); repeatable")
+    p.add_argument("--patterns", type=int, default=32, help="number of patterns (default 32)")
+    p.add_argument("--batch", type=int, default=50, help="mini-batch size (default 50)")
+    p.add_argument("--seconds", type=float, default=10.0, help="time per rig and device")
+    p.add_argument("--device-torch", dest="torch_device", action="append",
+                   help="device(s) (default: cpu, and cuda when present)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from app.cli.common import print_json
+    from pipeline.ldae.bench import measure_training
+
+    devices = args.torch_device or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
+    rows = [measure_training(r, d, args.patterns, args.batch, args.seconds)
+            for r in (args.rig or ["mini", "kang2018"]) for d in devices]
+    if args.json:
+        print_json(rows)
+        return 0
+    for r in rows:
+        print(f"{r['rig']:<12} {r['device']:<5} #={r['num_patterns']:<3} batch {r['batch']:<4} "
+              f"{r['steps_per_s']:8.2f} steps/s {r['samples_per_s']:9.0f} samples/s  synthesis "
+              f"{100 * r['synthesis_share']:5.1f}% of a step  ({r['parameters'] / 1e6:.1f} M weights, "
+              f"{r['threads']} threads)")
+    return 0

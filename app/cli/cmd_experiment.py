@@ -1,0 +1,56 @@
+"""``lumistage experiment figures``: train and evaluate what Figs. 5-8 and 12 need (slow)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("experiment", help="reproduce the paper's evaluations (slow)",
+                                   description="Experiments of Kang et al. 2018 Sec. 8.2.")
+    sub = parser.add_subparsers(dest="experiment_command", metavar="EXPERIMENT", required=True)
+    p = sub.add_parser("figures", help="Figs. 5, 6, 7, 8 and 12: trains, evaluates, writes tables/plots",
+                       description="Train (resumably, in OUT/runs/) learned L-DAEs for each #, the PCA "
+                       "baseline and the noise+quantization-in-the-loop variant; write figures.json, "
+                       "figures.md and fig5/6/7/8/12.png to OUT.")
+    p.add_argument("--rig", default="mini", help="rig (default mini)")
+    p.add_argument("--out", required=True, help="output folder (runs are kept and resumed)")
+    p.add_argument("--steps", type=int, default=20_000, help="training steps per run (default 20000)")
+    p.add_argument("--batch", type=int, default=50, help="mini-batch size (default 50)")
+    p.add_argument("--counts", default="4,8,16,32", help="numbers of patterns for Fig. 7")
+    p.add_argument("--main", type=int, default=16, help="# of Figs. 5, 6 and 8 (default 16)")
+    p.add_argument("--kappa-in-loop", type=float, default=0.01, help="noise of the in-loop variant")
+    p.add_argument("--samples", type=int, default=10_000, help="held-out lumitexels (default 10000)")
+    p.add_argument("--validate-every", type=int, default=2_000, help="steps between validations")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--device-torch", dest="torch_device", default="auto", help="torch device")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from pipeline.errors import LumistageError
+    from pipeline.ldae.config import TrainConfig
+    from pipeline.ldae.experiments import figures
+    from pipeline.rig import load_rig
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        counts = tuple(int(v) for v in args.counts.split(","))
+    except ValueError:
+        raise LumistageError(f"--counts: expected comma-separated integers, got {args.counts!r}") from None
+    if args.main not in counts:
+        raise LumistageError(f"--main {args.main} must be one of --counts {args.counts}")
+    rig = load_rig(args.rig)
+    base = TrainConfig(rig=args.rig, steps=args.steps, batch_size=args.batch, device=args.torch_device,
+                       validate_every=min(args.validate_every, args.steps),
+                       checkpoint_every=min(args.validate_every, args.steps))
+    base.validate("command line")
+    result = figures(rig, args.out, base, counts, args.main, args.kappa_in_loop, args.samples,
+                     log=lambda s: print(s, flush=True))
+    from pipeline.ldae.experiments import markdown
+
+    print(markdown(result))
+    return 0

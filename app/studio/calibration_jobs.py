@@ -1,0 +1,120 @@
+"""Worker jobs for the Calibrate panel: they drive ``pipeline.calibration`` the way
+``lumistage calibrate`` does, and on the virtual rig also photograph the calibration targets.
+
+Each job updates its own part of ``calibration.json`` (``load_or_new`` keeps the others) and
+returns the saved ``Calibration``. Target photographs (ColorChecker, diffuse patch) are capture
+sessions like any other, kept beside the calibration file so a fit can be re-run from disk.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from app.studio.parts import need_attr
+
+BOARD = "9x7:12:9"  # COLUMNSxROWS:SQUARE_MM:MARKER_MM, the command line's default board
+TARGETS = {"color": "colorchecker", "albedo": "diffuse-patch", "leds": "diffuse-patch"}
+
+
+def board_spec(text: str = BOARD):
+    spec_cls = need_attr("pipeline.calibration.charuco", "BoardSpec", "Camera calibration")
+    grid, square, marker = text.split(":")
+    cols, rows = (int(v) for v in grid.lower().split("x"))
+    return spec_cls(cols, rows, float(square), float(marker))
+
+
+def camera_job(token, rig, cal_path: Path, images: Path | None = None, plane: Path | None = None,
+               scale: int = 2):
+    """Intrinsics and pose from ChArUco views: rendered by the virtual rig, or a folder of photos."""
+    import cv2
+
+    from pipeline.errors import LumistageError
+
+    charuco = "pipeline.calibration.charuco"
+    calibrate = need_attr(charuco, "calibrate_camera", "Camera calibration")
+    load_or_new = need_attr("pipeline.calibration.model", "load_or_new", "Calibration")
+    spec = board_spec()
+    if images is None:
+        render = need_attr(charuco, "render_view", "Camera calibration")
+        poses = need_attr(charuco, "standard_views", "Camera calibration")(spec)
+        pinhole = need_attr("pipeline.acquisition.geometry", "PinholeCamera", "Camera calibration")
+        base = pinhole.from_rig(rig.camera)
+        truth = base.resized(base.width * scale, base.height * scale)
+        yield (0, len(poses) + 2, "photographing the board on the sample plane")
+        plane_img = render(truth, spec, spec.plane_pose(), supersample=2, seed=1)
+        views = []
+        for k, pose in enumerate(poses):
+            yield (k + 1, len(poses) + 2, f"photographing tilted view {k + 1}/{len(poses)}")
+            views.append(render(truth, spec, pose, supersample=2, seed=2 + k))
+    else:
+        paths = sorted(p for p in Path(images).iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
+        if not paths or plane is None:
+            raise LumistageError(f"{images}: needs ChArUco photographs and the plane photograph")
+        views = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in paths]
+        plane_img = cv2.imread(str(plane), cv2.IMREAD_GRAYSCALE)
+        for p, v in zip([*paths, plane], [*views, plane_img], strict=True):
+            if v is None:
+                raise LumistageError(f"{p}: not a readable image")
+    yield (1, 1, "detecting corners and calibrating")
+    result = calibrate(spec, views, plane_img)
+    cal = load_or_new(cal_path, rig)
+    cal.camera = result.camera
+    cal.camera_info = {"rms_px": result.rms_px, "views": result.views_used, "corners": result.corners,
+                       "board": vars(spec)}
+    cal.save(cal_path)
+    return cal
+
+
+def target_session_job(token, step: str, rig, client, virtual, patterns, cal_path: Path,
+                       session_folder: Path | None = None, albedo: float = 0.8, binning: int = 2):
+    """Colour, albedo or LED power. On the virtual rig the target is photographed first (a session
+    next to calibration.json); otherwise ``session_folder`` is a session of the target."""
+    session_cls = need_attr("pipeline.acquisition.session", "Session", "Calibration")
+    load_or_new = need_attr("pipeline.calibration.model", "load_or_new", "Calibration")
+    radiometric = "pipeline.calibration.radiometric"
+    if session_folder is None:
+        from pipeline.errors import LumistageError
+
+        if virtual is None:
+            raise LumistageError(f"the {step} calibration needs a session of the target: capture one "
+                                 "and pick it, or connect to the virtual rig")
+        session_folder = Path(cal_path).parent / f"target-{step}"
+        yield from _capture_target(token, step, rig, client, virtual, patterns, session_folder, binning)
+    session = session_cls.open(session_folder)
+    yield (1, 1, f"fitting the {step} calibration")
+    cal = load_or_new(cal_path, session.rig())
+    if step == "color":
+        cal.color_matrix, cal.color_info = need_attr(radiometric, "fit_color", "Colour calibration")(session)
+    elif step == "albedo":
+        fit = need_attr(radiometric, "fit_albedo", "Albedo calibration")
+        cal.albedo_scale, cal.albedo_info = fit(session, albedo, cal.color_matrix)
+    else:
+        fit = need_attr(radiometric, "fit_led_power", "LED calibration")
+        cal.led_power, cal.led_info = fit(session, albedo, cal.color_matrix, cal.albedo_scale)
+    cal.save(cal_path)
+    return cal
+
+
+def _capture_target(token, step, rig, client, virtual, patterns, folder: Path, binning: int):
+    """Photograph the target on the virtual rig: patterns for colour/albedo, OLAT for LEDs."""
+    import shutil
+
+    from app.studio.panels.capture_panel import _TokenBridge
+
+    load_sample = need_attr("pipeline.acquisition.samples", "load_sample", "The virtual camera")
+    camera_cls = need_attr("pipeline.acquisition.virtual_camera", "VirtualCamera", "The virtual camera")
+    session_cls = need_attr("pipeline.acquisition.session", "Session", "Calibration")
+    run_capture = need_attr("pipeline.acquisition.capture", "run_capture", "Calibration")
+    target = load_sample(TARGETS[step])
+    camera = camera_cls(rig, target, virtual.controller.led_state, seed=0, binning=binning)
+    if (folder / "manifest.json").exists():
+        shutil.rmtree(folder)  # a fresh photograph of the target each time it is calibrated
+    kind = "olat" if step == "leds" else "patterns"
+    session = session_cls.create(folder, rig=rig, kind=kind, camera=camera.describe(),
+                                 camera_model=camera.model,
+                                 patterns=patterns if kind == "patterns" else None)
+    try:
+        for event in run_capture(session, camera, client, token=_TokenBridge(token)):
+            yield (event.done, event.total, f"target: {event.message}")
+    finally:
+        camera.close()
