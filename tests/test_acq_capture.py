@@ -242,6 +242,8 @@ def test_bad_manifests_name_the_field(tmp_path, mini_rig, rigged):
     doc = json.loads(path.read_text())
     with pytest.raises(LumistageError, match="already holds a session"):
         _new_session(tmp_path / "s", mini_rig, rigged.camera)
+    with pytest.raises(LumistageError, match="pixel-to-plane model"):
+        Session.create(tmp_path / "t", rig=mini_rig, kind="olat", camera={}, camera_model=None)
     for change, field in (({"version": 9}, "version"), ({"kind": "movie"}, "kind"),
                           ({"images": [{"index": 99}]}, "images")):
         path.write_text(json.dumps({**doc, **change}))

@@ -79,8 +79,11 @@ def test_tiny_demo_end_to_end(tmp_path, mini_rig):
 
     src = json.loads(json.dumps(mini_rig.source))
     src["name"] = "mini-top"
-    src["boards"] = [b for b in src["boards"] if b["name"] == "top"]
-    stages = [ev.stage for ev in run_demo_steps(tmp_path / "demo", "glossy-checker", resolution=5, binning=8,
+    top = next(b for b in src["boards"] if b["name"] == "top")
+    # every other LED of the top board (48 LEDs): a subset of the rig, and a short OLAT capture
+    top.update(columns=top["columns"] // 2, rows=top["rows"] // 2, pitch=[2 * p for p in top["pitch"]])
+    src["boards"] = [top]
+    stages = [ev.stage for ev in run_demo_steps(tmp_path / "demo", "glossy-checker", resolution=8, binning=8,
                                                 renders=NOVEL_RENDERS[::2],
                                                 olat_rig=rig_from_dict(src, "mini-top"))]
     assert stages[-1] == "done"

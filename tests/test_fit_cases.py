@@ -140,3 +140,19 @@ def test_bad_input_is_a_clear_error(mini_rig) -> None:
         fit_lumitexels(mini_rig, good, np.full((4, 3), np.nan, np.float32))
     empty = fit_lumitexels(mini_rig, np.zeros((0, 640), np.float32), np.zeros((0, 3), np.float32))
     assert len(empty) == 0
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu(gt_rig) -> None:
+    from pipeline.fit.metrics import parameter_errors
+    from pipeline.fit.synthetic import synthetic_set
+
+    data = synthetic_set(gt_rig, 64, seed=31)
+    cpu = fit_lumitexels(gt_rig, data.lumitexels, data.positions)
+    gpu = fit_lumitexels(gt_rig, data.lumitexels, data.positions, device="cuda")
+    e = parameter_errors(cpu.arrays(), gpu.arrays())
+    vis = data.visible
+    assert np.median(e["normal_deg"][vis]) < 1e-3
+    assert np.median(e["rho_d_abs"][vis]) < 1e-4
+    np.testing.assert_array_equal(cpu.flags & FitFlags.DARK, gpu.flags & FitFlags.DARK)
