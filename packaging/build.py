@@ -6,7 +6,7 @@ Runs PyInstaller on packaging/lumistage.spec (work files in build/pyinstaller, r
 dist/lumistage/), adds the Linux desktop entry, icon and installer script, writes
 dist/lumistage/BUILD-INFO.json, prints the build's size and its largest parts, and packs
 dist/lumistage-<version>-<platform>-<machine>.tar.gz (.zip on Windows). Needs the
-``package`` extra: ``pip install -e ".[package]"``.
+``package`` extra (PyInstaller), which it installs with pip when it is missing.
 """
 
 from __future__ import annotations
@@ -56,11 +56,19 @@ def mib(n: int) -> str:
     return f"{n / 2**20:,.1f} MiB"
 
 
-def run_pyinstaller(clean: bool) -> None:
+def ensure_pyinstaller() -> None:
+    """`make package` sets up the dev environment only: install the `package` extra if needed."""
     try:
         import PyInstaller  # noqa: F401
     except ImportError:
-        sys.exit('packaging/build.py: PyInstaller is missing: pip install -e ".[package]"')
+        print('PyInstaller is missing: pip install -e ".[package]"', flush=True)
+        res = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "-e", f"{ROOT}[package]"])
+        if res.returncode != 0:
+            sys.exit('packaging/build.py: could not install the package extra (pip install -e ".[package]")')
+
+
+def run_pyinstaller(clean: bool) -> None:
+    ensure_pyinstaller()
     cmd = [sys.executable, "-m", "PyInstaller", "--noconfirm", "--distpath", str(DIST),
            "--workpath", str(WORK), str(SPEC)]
     if clean:

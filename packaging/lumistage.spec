@@ -41,15 +41,20 @@ excludes = [
 
 # Data and libraries that are installed with the packages but never used at run time.
 _DROP_PARTS = [
-    "torch/include/", "torch/share/", "torch/test/", "torch/bin/", "torchgen/",
+    "torch/include/", "torch/share/", "torch/test/", "torchgen/",
     "PySide6/Qt/qml/", "PySide6/Qt/translations/qtwebengine", "PySide6/include/",
     "PySide6/typesystems/", "PySide6/glue/", "PySide6/support/", "PySide6/scripts/",
 ]
 _DROP_NAMES = ["libjitbackend_test", "libtorchbind_test", "libbackend_with_compiler",
                "libaoti_custom_ops", "Qt6WebEngine", "libQt6WebEngine", "libQt6Quick", "libQt6Qml",
                "libQt6Pdf", "libQt6Designer"]
-_CUDA_NAMES = ["libcu", "libnv", "libcudnn", "libnccl", "cudart", "cublas", "cufft", "curand",
-               "cusolver", "cusparse", "nvrtc", "nvjitlink", "libtorch_cuda", "c10_cuda", "triton"]
+_CUDA_NAMES = ("libcudart", "libcublas", "libcudnn", "libcufft", "libcufile", "libcurand", "libcusolver",
+               "libcusparse", "libcupti", "libnvrtc", "libnvjitlink", "libnvtoolsext", "libnvshmem",
+               "libnccl", "libtorch_cuda", "libc10_cuda", "cudart64", "cublas64", "cudnn", "nvrtc64")
+
+
+# torch/bin holds protoc and C++ test programs; `import torch` needs only torch_shm_manager.
+_TORCH_BIN_KEEP = {"torch_shm_manager", "torch_shm_manager.exe"}
 
 
 def _keep(entry) -> bool:
@@ -57,7 +62,9 @@ def _keep(entry) -> bool:
     name = dest.rsplit("/", 1)[-1]
     if any(part in dest for part in _DROP_PARTS) or any(name.startswith(n) for n in _DROP_NAMES):
         return False
-    if not KEEP_CUDA and (dest.startswith("nvidia/") or any(n in name for n in _CUDA_NAMES)):
+    if dest.startswith("torch/bin/") and name not in _TORCH_BIN_KEEP:
+        return False
+    if not KEEP_CUDA and (dest.startswith(("nvidia/", "triton/")) or name.lower().startswith(_CUDA_NAMES)):
         return False
     return True
 

@@ -104,6 +104,37 @@ def _capture(folder: Path, rig: Any, sample: SvbrdfMaps, *, olat: bool, model: s
         crig.close()
 
 
+def snapshot_model(name_or_path: str, dest: Path, attempts: int = 3) -> Path:
+    """Copy a model folder to ``dest`` (once) so a run is immune to the model being retrained.
+
+    The copy is verified by loading it (the sidecar's weights hash); a copy caught between the
+    writer's two atomic renames fails that check and is taken again.
+    """
+    import shutil
+
+    from pipeline.ldae.modelio import load_model, resolve_model_path
+
+    if (dest / "model.json").exists():
+        load_model(dest)
+        return dest
+    src = resolve_model_path(name_or_path)
+    for attempt in range(attempts):
+        tmp = dest.with_name(f".{dest.name}.{os.getpid()}.tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(src, tmp)
+        try:
+            load_model(tmp)
+        except LumistageError:
+            shutil.rmtree(tmp, ignore_errors=True)
+            if attempt == attempts - 1:
+                raise
+            time.sleep(1.0)
+            continue
+        os.replace(tmp, dest)
+        return dest
+    raise LumistageError(f"{src}: could not copy the model")  # pragma: no cover
+
+
 def _common_mask(*maps: SvbrdfMaps) -> np.ndarray:
     m = np.ones(maps[0].shape, bool)
     for mp in maps:
@@ -198,6 +229,7 @@ def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, model: str 
     out.mkdir(parents=True, exist_ok=True)
     rig = load_rig("mini")
     truth = load_sample(sample, resolution)
+    model = str(snapshot_model(model, out / "model"))
     seconds: dict[str, float] = {}
 
     def timed(stage: str, steps: Iterator[Any], convert: Callable[[Any], DemoEvent]) -> Iterator[DemoEvent]:
@@ -267,7 +299,7 @@ def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, model: str 
         "parameter_errors": {"reconstruction": parameter_errors(gt, rec, mask),
                              "olat": parameter_errors(gt, olat, mask)},
         "seconds": seconds,
-        "files": {"session": "session", "maps": "maps", "olat_session": "olat-session",
+        "files": {"model": "model", "session": "session", "maps": "maps", "olat_session": "olat-session",
                   "olat_maps": "olat-maps",
                   "comparison": "comparison.png"},
     }

@@ -109,3 +109,16 @@ def test_cli_defaults_match_the_pipeline():
     assert (cmd_demo.DEFAULT_SAMPLE, cmd_demo.DEFAULT_RESOLUTION, cmd_demo.DEFAULT_BINNING) == (
         demo.DEFAULT_SAMPLE, demo.DEFAULT_RESOLUTION, demo.DEFAULT_BINNING)
     assert cmd_rec.DEFAULT_CHUNK_PIXELS == rec.DEFAULT_CHUNK_PIXELS
+
+
+def test_snapshot_model_copies_and_verifies(tmp_path):
+    from pipeline.demo import snapshot_model
+    from pipeline.ldae.modelio import load_model
+
+    dest = snapshot_model("mini-16", tmp_path / "model")
+    copy = load_model(dest)
+    assert copy.path == dest and copy.num_patterns == 16
+    assert snapshot_model("mini-16", dest) == dest  # kept, not copied again
+    (dest / "weights.safetensors").write_bytes(b"broken")
+    with pytest.raises(LumistageError):
+        snapshot_model("mini-16", dest)

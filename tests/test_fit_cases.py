@@ -47,7 +47,7 @@ def test_degenerate_points_get_valid_parameters_and_flags(mini_rig) -> None:
     _finite(r)
     assert r.flags[0] & FitFlags.DARK
     assert r.flags[1] & FitFlags.NO_SPECULAR, describe(int(r.flags[1]))
-    assert r.alpha_x[1] == pytest.approx(0.1) and r.rho_s[1].max() < 1e-3
+    assert 0.005 <= r.alpha_y[1] <= r.alpha_x[1] <= 0.6 and r.rho_s[1].max() < 1e-3
     assert abs(r.rho_d[1, 0] - 0.6) < 1e-3
     assert r.flags[4] & FitFlags.INVALID_INPUT
     assert r.residual.shape == (5,) and np.all(r.residual >= 0)

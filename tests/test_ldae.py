@@ -26,6 +26,15 @@ from pipeline.ldae.modelio import load_model, save_model
 TINY = (8, 8, 8, 8, 8, 8, 8, 8, 8, 8)
 
 
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread: on a shared, loaded CPU, intra-op threads spin and run 20x slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
 def tiny_net(num_leds: int = 640, patterns: int = 4, mean: torch.Tensor | None = None) -> LdaeNet:
     return LdaeNet(LdaeArchitecture(num_leds, patterns, TINY), mean)
 
@@ -149,7 +158,7 @@ def test_wrong_rig_and_damaged_files_are_refused(tmp_path, mini_rig, gt_rig):
         load_model(tmp_path / "m", gt_rig)
     weights = tmp_path / "m" / "weights.safetensors"
     weights.write_bytes(weights.read_bytes()[:-10] + b"0123456789")
-    with pytest.raises(FileFormatError, match="weights.sha256"):
+    with pytest.raises(FileFormatError, match=r"weights\.sha256"):
         load_model(tmp_path / "m")
     (tmp_path / "m" / "model.json").write_text('{"format": "something-else"}')
     with pytest.raises(FileFormatError, match="format"):

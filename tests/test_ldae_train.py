@@ -16,6 +16,15 @@ from pipeline.ldae.train import build_net, resolve_device, train, validation_l_a
 TINY = [16, 16, 16, 16, 16, 16, 32, 32, 32, 32]
 
 
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread: on a shared, loaded CPU, intra-op threads spin and run 20x slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
 def tiny_config(**kw) -> TrainConfig:
     base = dict(rig="mini", num_patterns=4, steps=40, lr=1e-3, lr_final=1e-4, batch_size=20,
                 hidden_widths=TINY, validation_size=100, mean_samples=200, pca_samples=600, bn_samples=100,

@@ -118,7 +118,10 @@ def test_cpu_build_leaves_out_what_it_does_not_use(exe: Path) -> None:
     banned = ("libcudart", "libcublas", "libcudnn", "libnccl", "libnvrtc", "libtorch_cuda",
               "QtWebEngine", "libQt6WebEngine", "libQt6Quick", "libQt6Qml")
     assert not [n for n in names if n.startswith(banned)]
-    assert not [r for r in rel if "/torch/include/" in r or "/torch/test/" in r or "/tests/" in r]
+    assert not [r for r in rel if "/torch/include/" in r or "/torch/test/" in r]
+    assert not [r for r in rel if r.startswith("_internal/tests/")]
+    torch_bin = {p.name for p in (APP / "_internal" / "torch" / "bin").glob("*")}
+    assert torch_bin <= {"torch_shm_manager", "torch_shm_manager.exe"}, torch_bin  # the rest are tests
     assert not [r for r in rel if "pytest" in r.split("/")[1:2]]
     size = sum(p.stat().st_size for p in APP.rglob("*") if p.is_file())
     assert size < SIZE_LIMIT, f"build is {size / 2**20:.0f} MiB"

@@ -28,12 +28,15 @@ def _uniform_sample(resolution: int):
                       extent_mm=(-60.0, -60.0, 60.0, 60.0), metadata={"sample": "uniform-test"})
 
 
-def _capture(folder: Path, rig, sample, olat_rig=None, model="mini-16"):
+def _capture(folder: Path, rig, sample, olat_rig=None, model=None):
     from pipeline.acquisition.capture import run_capture
     from pipeline.acquisition.geometry import PinholeCamera
     from pipeline.acquisition.session import Session
     from pipeline.acquisition.setup import CameraSpec, model_patterns, open_capture_rig
+    from pipeline.demo import snapshot_model
 
+    if olat_rig is None:  # a private copy: the shipped model may be retrained meanwhile
+        model = str(snapshot_model(model or "mini-16", folder.parent / "model"))
     crig = open_capture_rig(rig, "virtual", CameraSpec("virtual"), binning=BINNING, seed=3,
                             sample_maps=sample)
     try:
@@ -55,6 +58,17 @@ def _capture(folder: Path, rig, sample, olat_rig=None, model="mini-16"):
 @pytest.fixture(scope="module")
 def patterns_session(tmp_path_factory, mini_rig):
     return _capture(tmp_path_factory.mktemp("rec") / "session", mini_rig, _uniform_sample(RESOLUTION))
+
+
+@pytest.fixture(scope="module")
+def plain_maps(patterns_session, tmp_path_factory):
+    """One reconstruction of the patterns session, shared by the tests that compare with it."""
+    from pipeline.reconstruct import reconstruct_session
+
+    calls = []
+    out = reconstruct_session(patterns_session, tmp_path_factory.mktemp("plain") / "maps", chunk_pixels=12,
+                              progress=lambda d, t: calls.append((d, t)))
+    return out, calls
 
 
 @pytest.fixture(scope="module")
@@ -84,17 +98,14 @@ def test_texel_pixels_see_their_texels(patterns_session):
     assert np.max(np.linalg.norm(seen - grid.centres()[ok], axis=-1)) < 8.0
 
 
-def test_reconstruct_patterns_session(patterns_session, tmp_path):
-    from pipeline.reconstruct import reconstruct_session
+def test_reconstruct_patterns_session(plain_maps):
     from pipeline.svbrdf import load_maps
 
-    calls = []
-    out = reconstruct_session(patterns_session, tmp_path / "maps", chunk_pixels=16,
-                              progress=lambda d, t: calls.append((d, t)))
+    out, calls = plain_maps
     maps = load_maps(out)
     gt = _uniform_sample(RESOLUTION)
     assert maps.shape == gt.shape and maps.mask is not None and maps.mask.mean() > 0.9
-    assert calls[-1][0] == calls[-1][1] and not (tmp_path / "maps" / ".partial").exists()
+    assert calls[-1][0] == calls[-1][1] and not (out / ".partial").exists()
     m = maps.mask
     ang = np.degrees(np.arccos(np.clip(np.sum(maps.normal * gt.normal, -1), -1, 1)))[m]
     assert np.median(ang) < 10.0  # a 16-pattern decode is not exact, but the frame is found
@@ -119,9 +130,9 @@ def test_reconstruct_olat_session_is_accurate(tmp_path, mini_rig, top_rig):
     assert abs(np.median(hi) / 0.25 - 1) < 0.2 and abs(np.median(lo) / 0.12 - 1) < 0.2
 
 
-def test_cancel_then_resume_skips_finished_chunks(patterns_session, tmp_path, monkeypatch):
+def test_cancel_then_resume_skips_finished_chunks(patterns_session, plain_maps, tmp_path, monkeypatch):
     import pipeline.fit
-    from pipeline.reconstruct import reconstruct_session, reconstruct_steps
+    from pipeline.reconstruct import reconstruct_steps
     from pipeline.svbrdf import load_maps
 
     out = tmp_path / "maps"
@@ -147,34 +158,30 @@ def test_cancel_then_resume_skips_finished_chunks(patterns_session, tmp_path, mo
     total = events[-1].total
     assert sum(fitted) == total - 12 and sum(first) == 12  # nothing fitted twice
     resumed = load_maps(out)
-    fresh = load_maps(reconstruct_session(patterns_session, tmp_path / "fresh", chunk_pixels=12))
+    fresh = load_maps(plain_maps[0])  # the same chunking, run in one go
     np.testing.assert_allclose(resumed.normal, fresh.normal, atol=1e-5)
     np.testing.assert_allclose(resumed.rho_d, fresh.rho_d, atol=1e-5)
 
 
-def test_partial_results_of_other_inputs_are_discarded(patterns_session, tmp_path):
-    from pipeline.reconstruct import PARTIAL, reconstruct_steps
-
-    out = tmp_path / "maps"
-    (out / PARTIAL).mkdir(parents=True)
-    (out / PARTIAL / "state.json").write_text('{"format": "lumistage-reconstruct-state", "fingerprint": "x"}')
-    np.savez(out / PARTIAL / "chunk_00000.npz", junk=np.zeros(3))
-    events = list(reconstruct_steps(patterns_session, out, chunk_pixels=1000))
-    assert not any(e.message.startswith("resuming") for e in events)
-    assert (out / "maps.json").exists()
-
-
-def test_memory_mapped_measurements(patterns_session, tmp_path, monkeypatch):
+def test_stale_partial_discarded_and_measurements_memory_mapped(patterns_session, tmp_path, monkeypatch):
+    """Partial results of other inputs are thrown away; large measurements go to a memmap."""
     import pipeline.reconstruct as rec
     from pipeline.svbrdf import load_maps
 
+    out = tmp_path / "maps"
+    (out / rec.PARTIAL).mkdir(parents=True)
+    stale = '{"format": "lumistage-reconstruct-state", "fingerprint": "x"}'
+    (out / rec.PARTIAL / "state.json").write_text(stale)
+    np.savez(out / rec.PARTIAL / "chunk_00000.npz", junk=np.zeros(3))
     monkeypatch.setattr(rec, "RAM_BUDGET_BYTES", 1024)
-    seen = []
-    for ev in rec.reconstruct_steps(patterns_session, tmp_path / "maps", chunk_pixels=1000):
+    events, mapped = [], []
+    for ev in rec.reconstruct_steps(patterns_session, out, chunk_pixels=1000):
+        events.append(ev)
         if ev.stage == "fit":
-            seen.append((tmp_path / "maps" / rec.PARTIAL / "measurements.npy").exists())
-    assert seen and all(seen)
-    assert load_maps(tmp_path / "maps").mask.any()
+            mapped.append((out / rec.PARTIAL / "measurements.npy").exists())
+    assert not any(e.message.startswith("resuming") for e in events)
+    assert mapped and all(mapped)
+    assert load_maps(out).mask.any() and not (out / rec.PARTIAL).exists()
 
 
 def test_bad_inputs_give_one_line_errors(patterns_session, tmp_path, capsys):
@@ -196,14 +203,14 @@ def test_bad_inputs_give_one_line_errors(patterns_session, tmp_path, capsys):
     assert "incomplete" in capsys.readouterr().err
 
 
-def test_calibration_scales_the_albedo(patterns_session, tmp_path, mini_rig):
+def test_calibration_scales_the_albedo(patterns_session, plain_maps, tmp_path, mini_rig):
     import shutil
 
     from pipeline.calibration.model import Calibration
     from pipeline.reconstruct import reconstruct_session
     from pipeline.svbrdf import load_maps
 
-    plain = load_maps(reconstruct_session(patterns_session, tmp_path / "plain"))
+    plain = load_maps(plain_maps[0])
     calibrated = tmp_path / "session"
     shutil.copytree(patterns_session, calibrated)
     cal = Calibration.new(mini_rig)
@@ -212,7 +219,7 @@ def test_calibration_scales_the_albedo(patterns_session, tmp_path, mini_rig):
     doc = json.loads((calibrated / "manifest.json").read_text())
     doc["calibration"] = {"path": str(tmp_path / "calibration.json"), "sha256": ""}
     (calibrated / "manifest.json").write_text(json.dumps(doc))
-    maps = load_maps(reconstruct_session(calibrated, tmp_path / "cal"))
+    maps = load_maps(reconstruct_session(calibrated, tmp_path / "cal", chunk_pixels=1000))
     m = maps.mask & plain.mask & (plain.rho_d.mean(-1) > 0.05)
     ratio = np.median(maps.rho_d[m] / np.maximum(plain.rho_d[m], 1e-6))
     assert 0.35 < ratio < 0.65  # the decoder is nonlinear, so only about half

@@ -16,7 +16,7 @@ def test_self_test_clicks_through_every_step(qapp, tmp_path, capsys):
     from app.studio.self_test import STEP_NAMES, run_self_test
 
     out = tmp_path / "shots"
-    assert run_self_test(str(out), binning=8) == 0
+    assert run_self_test(str(out), binning=8, all_renders=False) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[-1] == "READY"
     for step in STEP_NAMES:

@@ -112,6 +112,12 @@ def test_patterns_gallery_and_upload(window, qtbot):
     expected = window.state.model.patterns_uint8()
     for k in (0, 15):
         assert ctrl.slot_bytes(k) == expected[k].tobytes()
+    # Rig ▸ Show pattern lights pattern 3 on the controller
+    rig_panel = window.panels[Step.RIG]
+    assert rig_panel.pattern_button.isEnabled() and rig_panel.pattern_spin.maximum() == 16
+    rig_panel.pattern_spin.setValue(3)
+    rig_panel.pattern_button.click()
+    qtbot.waitUntil(lambda: np.array_equal(ctrl.led_state(), expected[2] / 255.0), timeout=5000)
 
 
 def test_settings_remember_rig_device_and_recent_sessions(tmp_path):
@@ -228,3 +234,24 @@ def test_preview_opens_maps_and_drives_the_viewport(window, qtbot, tmp_path):
         pre.exposure.setValue(1.5)
         assert pre.relight.exposure() == 1.5
         assert "light at" in pre.relight_info.text()
+
+
+def test_quitting_during_a_capture_waits_for_it_and_frees_the_session(qtbot, tmp_path):
+    w = make_window(qtbot, tmp_path)
+    w.panels[Step.PATTERNS].load("mini-16")
+    qtbot.waitUntil(lambda: w.state.model is not None and not w.pool.busy(), timeout=20_000)
+    cap = w.panels[Step.CAPTURE]
+    folder = tmp_path / "sessions" / "quit"
+    cap.set_session_folder(folder)
+    cap.binning.setValue(8)
+    cap.start_button.click()
+    qtbot.waitUntil(lambda: cap.session is not None and len(cap.session.completed()) >= 1, timeout=60_000)
+    ctrl = w.state.virtual.controller
+    w.close()  # cancels and waits for the capture, switches the LEDs off, closes the device
+    assert not w.pool.active and w.pool.pool.activeThreadCount() == 0
+    assert not ctrl.led_state().any()
+    from pipeline.acquisition.session import Session
+
+    session = Session.open(folder)
+    assert 1 <= len(session.completed()) < 16
+    assert not (folder / ".lock").exists() and not any(folder.glob("*.lock"))

@@ -54,7 +54,8 @@ class StepList(QListWidget):
             self.addItem(QListWidgetItem())
             self._paint_item(i)
         self.currentRowChanged.connect(self.step_selected)
-        self.setMinimumWidth(230)
+        self.setMinimumWidth(260)
+        self.setWordWrap(True)
 
     def set_state(self, index: int, state: str, note: str = "") -> None:
         if state not in STATE_LOOK:

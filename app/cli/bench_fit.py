@@ -57,7 +57,8 @@ def _scipy_fit(rig: Any, lumitexels: Any, positions: Any) -> tuple[dict[str, Any
         out.append(as_fit(x))
         residual.append(np.linalg.norm(prob.residual(x)) / max(np.linalg.norm(y64[i]), 1e-30))
     dt = time.perf_counter() - t0
-    fit = {k: np.array([o[k] for o in out]) for k in out[0]}
+    # stored as float32, like FitResult, so both sides are compared at the same output precision
+    fit = {k: np.array([o[k] for o in out]).astype(np.float32) for k in out[0]}
     return fit, dt, np.array(residual)
 
 

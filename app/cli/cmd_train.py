@@ -59,7 +59,8 @@ def config_from_args(args: argparse.Namespace):
         try:
             cfg.hidden_widths = [int(v) for v in args.widths.split(",")]
         except ValueError:
-            raise LumistageError(f"--widths: expected comma-separated integers, got {args.widths!r}") from None
+            raise LumistageError(f"--widths: expected comma-separated integers, got {args.widths!r}"
+                                 ) from None
     cfg.validate("command line")
     return cfg
 
@@ -69,7 +70,7 @@ def _interrupt_on_term() -> None:
     the trainer writes its checkpoint before the process ends."""
     import signal
 
-    def handler(signum, frame):  # noqa: ARG001
+    def handler(signum, frame):
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, handler)

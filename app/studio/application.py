@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import sys
 
+from PySide6.QtGui import QIcon
 from PySide6.QtWidgets import QApplication
+
+from pipeline.resources import resource_path
 
 # Python hands the GIL over every 5 ms by default; the GUI thread re-takes it on every call
 # into Qt, so while workers run Python code each event waits up to that long, several times.
@@ -20,6 +23,9 @@ def qt_app() -> QApplication:
     app.setOrganizationName("Lumistage")
     app.setApplicationName("studio")
     app.setApplicationDisplayName("Lumistage studio")
+    icon = resource_path("icons", "lumistage.png")
+    if icon.exists():
+        app.setWindowIcon(QIcon(str(icon)))
     return app  # type: ignore[return-value]
 
 

@@ -1,10 +1,11 @@
 """``lumistage studio --self-test DIR``: the whole click-through on the virtual rig, with screenshots.
 
 Opens the window with fresh settings (DIR/settings.ini) and sessions under DIR/sessions, then
-presses the same buttons a technician would: connect to the virtual rig, load the shipped
-model mini-16 and upload it, preview and capture a small session, reconstruct, preview and
-compare with the ground truth, export. After each step it saves a screenshot of the panel
-(DIR/NN-step.png). A heartbeat timer measures the longest stall of the GUI thread all along.
+presses the same buttons a technician would: connect to the virtual rig, calibrate the camera,
+load the shipped model mini-16 and upload it, preview and capture a small session,
+reconstruct, preview and compare with the ground truth (the demo's novel lights and view),
+export. After each step it saves a screenshot of the panel (DIR/NN-step.png). A heartbeat
+timer measures the longest stall of the GUI thread all along.
 Prints one line per step, then READY and exits 0 when every step worked; otherwise prints
 what failed (a missing pipeline part is named) and exits 1.
 """
@@ -21,7 +22,7 @@ from PySide6.QtCore import QElapsedTimer, QEventLoop, QTimer
 
 from app.studio.session_state import Step, StepState
 
-STEP_NAMES = ("connect to the virtual rig", "calibrate the camera", "load the shipped model mini-16",
+STEP_NAMES = ("connect to the virtual rig", "light one LED", "calibrate the camera", "load the shipped model mini-16",
               "upload and verify the patterns", "preview one photograph", "capture a small session",
               "reconstruct the maps",
               "compare with the ground truth", "export")
@@ -139,7 +140,9 @@ class ClickThrough:
         return ok
 
 
-def run_self_test(out_dir: str, binning: int = 4) -> int:
+def run_self_test(out_dir: str, binning: int = 4, all_renders: bool = True) -> int:
+    """``binning`` of the virtual camera (4: 64 x 51 pixels on mini); ``all_renders`` compares
+    under all of the demo's lights (else the first only, faster)."""
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
     os.environ["LUMISTAGE_SETTINGS"] = str(out / "settings.ini")
@@ -169,6 +172,11 @@ def run_self_test(out_dir: str, binning: int = 4) -> int:
     try:
         ct.step(Step.RIG, "connect to the virtual rig", lambda: None, 30,
                 lambda: st.step_state(Step.RIG) == StepState.DONE)
+        rig = p[Step.RIG]
+        rig.led_spin.setValue(300)
+        ct.step(Step.RIG, "light one LED", ct.click(rig.led_button), 30,
+                lambda: st.virtual is not None and st.virtual.controller.led_state()[300] > 0
+                and rig.layout_view.values is not None and rig.layout_view.values[300] > 0)
         ct.screenshot(Step.RIG)
         ct.step(Step.CALIBRATE, "calibrate the camera", lambda: p[Step.CALIBRATE].run_calibration("camera"),
                 120,
@@ -199,8 +207,11 @@ def run_self_test(out_dir: str, binning: int = 4) -> int:
             ct.screenshot(Step.PREVIEW, "-maps")
             pre.tabs.setCurrentIndex(2)
             if pre.truth is not None:
-                ct.step(Step.PREVIEW, "compare with the ground truth", ct.click(pre.compare_button), 120,
-                        lambda: getattr(pre, "last_metrics", None) is not None)
+                if all_renders:
+                    pre.light_combo.setCurrentIndex(pre.light_combo.count() - 1)  # all, as the demo
+                if ct.step(Step.PREVIEW, "compare with the ground truth", ct.click(pre.compare_button), 240,
+                           lambda: getattr(pre, "last_metrics", None) is not None):
+                    print(f"     {pre.compare_label.text()}", flush=True)
             ct.screenshot(Step.PREVIEW, "-compare")
             pre.tabs.setCurrentIndex(0)
         else:

@@ -67,7 +67,7 @@ class CancelToken:
             self._progress(values if len(values) != 1 else values[0])
 
 
-WORKER_NICENESS = 5
+WORKER_NICENESS = 0
 
 
 def _lower_priority() -> None:
@@ -187,6 +187,7 @@ class WorkerPool(QObject):
         """Cancel every worker and wait for them (called on quit); True when all stopped."""
         self.cancel_all()
         ok = self.pool.waitForDone(timeout_ms)
+        self.active = [w for w in self.active if not w.done.is_set()]
         if not ok:
             log.error("workers still running after %d ms: %s", timeout_ms,
                       ", ".join(w.name for w in self.active))

@@ -24,7 +24,7 @@ from pipeline.fit.start import frame_from, ranked_starts
 from pipeline.lumitexel import RigTensors
 from pipeline.rig import Rig
 
-DEFAULT_ALPHA = 0.1  # roughness reported where it is undetermined (dark, no specular lobe)
+DEFAULT_ALPHA = 0.1  # roughness reported for points that are not fitted (DARK, FEW_SAMPLES)
 CHUNK_ELEMENTS = 1 << 20  # points x LEDs per chunk: ~200 MB of temporaries
 DARK_RATIO = 1e-3  # darker than a flat ρd = 0.001 diffuse point at the same place: DARK
 NO_SPECULAR_SHARE = 1e-3
@@ -161,10 +161,6 @@ def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings
     if rho_d.shape[1] == 1:  # grey input: the same albedo in R, G, B
         rho_d, rho_s = rho_d.expand(-1, 3), rho_s.expand(-1, 3)
     _post_flags(flags, geo, terms, frame, ax, ay, rho_s.mean(dim=1), grey, settings, dark | few)
-    # no lobe to speak of: report the default roughness rather than an arbitrary value
-    nospec = (flags & int(FitFlags.NO_SPECULAR)) > 0
-    ax[nospec] = DEFAULT_ALPHA
-    ay[nospec] = DEFAULT_ALPHA
     normal, tangent, ax, ay = _canonical(frame, ax, ay)
     return FitResult(
         normal=normal.cpu().numpy().astype(np.float32),

@@ -96,7 +96,7 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
     eye = torch.eye(NUM_PARAMS, dtype=dt, device=dev)
     yy = torch.sum(y * y, dim=-1)
     # a point that fits to (about) the float precision is done
-    exact = (100.0 * torch.finfo(dt).eps) ** 2
+    exact = (10.0 * torch.finfo(dt).eps) ** 2
     state.converged |= state.cost <= exact * yy
 
     for _ in range(settings.max_iterations):

@@ -8,8 +8,8 @@ from typing import Any
 import torch
 
 from pipeline.ldae.loss import total_loss
-from pipeline.ldae.optim import RmsProp
 from pipeline.ldae.model import LdaeArchitecture, LdaeNet, parameter_count
+from pipeline.ldae.optim import RmsProp
 from pipeline.rig import load_rig
 from pipeline.synthesis import LumitexelStream
 

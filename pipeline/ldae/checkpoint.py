@@ -12,8 +12,8 @@ import torch
 from pipeline.errors import FileFormatError, LumistageError
 from pipeline.ldae.config import TrainConfig
 from pipeline.ldae.model import LdaeNet
-from pipeline.ldae.optim import RmsProp
 from pipeline.ldae.modelio import atomic_write_bytes, atomic_write_json, read_tensors, tensors_to_bytes
+from pipeline.ldae.optim import RmsProp
 from pipeline.rig import Rig
 
 CHECKPOINT_FORMAT = "lumistage-ldae-checkpoint"

@@ -45,7 +45,7 @@ class TrainConfig:
 
     @property
     def lr_drop_step(self) -> int:
-        return int(round(self.steps * self.lr_drop_fraction))
+        return round(self.steps * self.lr_drop_fraction)
 
     def learning_rate(self, step: int) -> float:
         return self.lr if step < self.lr_drop_step else self.lr_final

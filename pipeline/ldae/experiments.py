@@ -51,7 +51,8 @@ def train_all(out: Path, specs: dict[str, TrainConfig], rig: Rig, log: Log) -> N
 
 
 def _fig5(rig: Rig, learned: np.ndarray, pca: np.ndarray, k: int = 8) -> np.ndarray:
-    rows = [[labelled(pattern_tile(rig, learned[i] / 255.0), f"learned {i}") for i in range(min(k, len(learned)))],
+    rows = [[labelled(pattern_tile(rig, learned[i] / 255.0), f"learned {i}")
+             for i in range(min(k, len(learned)))],
             [labelled(pattern_tile(rig, pca[i] / 255.0), f"PCA {i}") for i in range(min(k, len(pca)))]]
     return grid(rows)
 
@@ -81,8 +82,8 @@ def figures(rig: Rig, out: str | Path, base: TrainConfig, counts: tuple[int, ...
     train_all(out, specs, rig, log)
     models = {name: load_model(out / "runs" / name / "model", rig) for name in specs}
     pca = models[f"pca-{main}"]
-    evals = {name: evaluate(m, rig, pca if name == f"learned-{main}" else None, samples=samples, seed=seed)
-             for name, m in models.items() if name != f"pca-{main}"}
+    evals = {name: evaluate(m, rig, pca if name == f"learned-{main}" else None, samples=samples,
+                            seed=seed) for name, m in models.items() if name != f"pca-{main}"}
     main_eval = evals[f"learned-{main}"]["l_auto"]
     fig6 = {k: main_eval[k] for k in ("ldae", "pca_decoder", "ldae_pinv", "pca_pinv", "mean")}
     fig7 = {n: {"ldae": evals[f"learned-{n}"]["l_auto"]["ldae"]["uint8"],
@@ -95,7 +96,8 @@ def figures(rig: Rig, out: str | Path, base: TrainConfig, counts: tuple[int, ...
     result = {"format": "lumistage-ldae-figures", "version": 1, "rig": rig.name, "samples": samples,
               "seed": seed, "steps": base.steps, "batch_size": base.batch_size, "main_patterns": main,
               "kappa_in_loop": kappa_in_loop, "fig6": fig6, "fig7": fig7, "fig8": fig8,
-              "runs": {n: {"step": m.sidecar["step"], "val": m.sidecar["metrics"]} for n, m in models.items()}}
+              "runs": {n: {"step": m.sidecar["step"], "val": m.sidecar["metrics"]}
+                       for n, m in models.items()}}
     atomic_write_json(out / "figures.json", result)
     atomic_write_bytes(out / "fig7.png", png_bytes(line_plot(
         {k: [(n, fig7[n][k]) for n in counts] for k in ("ldae", "ldae_pinv", "pca_pinv")},
@@ -105,7 +107,8 @@ def figures(rig: Rig, out: str | Path, base: TrainConfig, counts: tuple[int, ...
         {name: [(k, row[f"{k:g}"]) for k in kap] for name, row in fig8.items()},
         f"Fig. 8: L_auto against noise kappa (# = {main})", "kappa", "L_auto", log_x=True, markers=True)))
     learned = models[f"learned-{main}"]
-    atomic_write_bytes(out / "fig5.png", png_bytes(_fig5(rig, learned.patterns_uint8(), pca.patterns_uint8())))
+    atomic_write_bytes(out / "fig5.png",
+                       png_bytes(_fig5(rig, learned.patterns_uint8(), pca.patterns_uint8())))
     data = fixed_set(rig, 64, seed=seed + 1)
     p_l, p_p = learned.patterns_quantized(), pca.patterns_quantized()
     decoders = {"L-DAE": lambda x: learned.decode(learned.measure(x)),
@@ -115,7 +118,8 @@ def figures(rig: Rig, out: str | Path, base: TrainConfig, counts: tuple[int, ...
     peaks = torch.argsort(data.max(dim=1).values, descending=True)
     pick = [int(peaks[0]), int(peaks[8]), int(peaks[32]), int(peaks[63])]  # sharp lobe .. diffuse
     atomic_write_bytes(out / "fig6.png", png_bytes(_lumitexel_rows(rig, data, decoders, pick)))
-    fig12_dec = {f"# = {n}": (lambda m: lambda x: m.decode(m.measure(x)))(models[f"learned-{n}"]) for n in counts}
+    fig12_dec = {f"# = {n}": (lambda m: lambda x: m.decode(m.measure(x)))(models[f"learned-{n}"])
+                 for n in counts}
     atomic_write_bytes(out / "fig12.png", png_bytes(_lumitexel_rows(rig, data, fig12_dec, list(range(6)))))
     (out / "figures.md").write_text(markdown(result), encoding="utf-8")
     return result

@@ -189,7 +189,8 @@ def architecture_from_sidecar(doc: dict[str, Any], path: Path) -> LdaeArchitectu
         raise FileFormatError(path / SIDECAR, "architecture", str(exc)) from None
 
 
-def _load_weights_checked(folder: Path, doc: dict[str, Any]) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+def _load_weights_checked(folder: Path, doc: dict[str, Any]
+                          ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Weights whose SHA-256 matches the sidecar; one retry covers a concurrent rewrite."""
     for attempt in range(2):
         blob_path = folder / WEIGHTS

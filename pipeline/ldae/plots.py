@@ -49,7 +49,7 @@ def line_plot(series: dict[str, list[tuple[float, float]]], title: str, xlabel: 
     def px(x: float, y: float) -> tuple[int, int]:
         u = left + (fx(x) - x0) / (x1 - x0) * (w - left - right)
         v = h - bottom - (fy(y) - y0) / (y1 - y0) * (h - top - bottom)
-        return int(round(u)), int(round(v))
+        return round(u), round(v)
 
     cv2.rectangle(img, (left, top), (w - right, h - bottom), (0, 0, 0), 1)
     for i in range(5):

@@ -166,9 +166,7 @@ def prepare_run(run: Path, config: TrainConfig, resume: bool, steps: int | None 
         if not resume:
             raise LumistageError(f"{run}: already holds a training run; pass --resume to continue "
                                  "it or choose another --out folder")
-        from pipeline.ldae.config import TrainConfig as _TC
-
-        stored = _TC.from_json(json.loads(cfg_path.read_text(encoding="utf-8")), cfg_path)
+        stored = TrainConfig.from_json(json.loads(cfg_path.read_text(encoding="utf-8")), cfg_path)
         if stored.rig != config.rig or stored.num_patterns != config.num_patterns:
             raise LumistageError(f"{run}: this run trains rig {stored.rig!r} with "
                                  f"{stored.num_patterns} patterns, not {config.rig!r} with "

@@ -291,6 +291,8 @@ class CapturePanel(Panel):
                   else " — lengthen the exposure" if frame.max() < 400 else "")
         self.progress.end(f"preview at {self.exposure_ms.value():g} ms: max {float(frame.max()):.0f} of 4095 "
                           f"counts, {sat:.1f} % saturated{advice} (capture meters its own exposure)")
+        if self.state.step_state(Step.CAPTURE) == StepState.NOT_STARTED:
+            self.mark(StepState.NOT_STARTED, "preview taken — Start capture")
 
     # -- capture -----------------------------------------------------------------------
     def _bracket(self):

@@ -22,6 +22,7 @@ from PySide6.QtWidgets import (
 from app.studio.panels.base import Panel, ProgressWithEta
 from app.studio.parts import need_attr
 from app.studio.session_state import Step, StepState
+from pipeline.errors import LumistageError
 from widgets.loss_plot import LossPlot
 from widgets.pattern_gallery import PatternGallery
 
@@ -36,12 +37,15 @@ def load_models(_token, name: str, rig):
     model = load_model(name, rig)
     baseline = None
     if model.kind != "pca":
-        for candidate in (f"{name}-pca", str(Path(str(model.path)).with_name(Path(str(model.path)).name
-                                                                               + "-pca"))):
+        folder = Path(str(model.path))
+        beside = folder.with_name(folder.name + "-pca")
+        for candidate in (beside, f"{name}-pca"):
+            if isinstance(candidate, Path) and not candidate.exists():
+                continue
             try:
-                baseline = load_model(candidate, rig)
+                baseline = load_model(str(candidate), rig)
                 break
-            except Exception:  # no baseline beside it: the gallery shows the learned patterns alone
+            except LumistageError:  # no usable baseline: the gallery shows the learned patterns alone
                 continue
     return model, baseline
 
@@ -60,6 +64,15 @@ def train_job(token, run: Path, rig, patterns: int, steps: int):
     return run / "model"
 
 
+def model_name(model) -> str:
+    """A model's name for people: its folder, or the training run's folder for a run's model/."""
+    return model_name_of_folder(Path(str(model.path)))
+
+
+def model_name_of_folder(folder: Path) -> str:
+    return folder.parent.name if folder.name == "model" else folder.name
+
+
 class PatternsPanel(Panel):
     step = Step.PATTERNS
     title = "3. Patterns"
@@ -74,6 +87,10 @@ class PatternsPanel(Panel):
         for name in SHIPPED:
             self.model_combo.addItem(name, name)
         self.model_combo.setToolTip("A shipped model, or a model folder (Browse)")
+        remembered = ctx.settings.get("model")
+        if self.model_combo.findData(remembered) < 0 and Path(remembered).is_dir():
+            self.model_combo.addItem(model_name_of_folder(Path(remembered)), remembered)
+        self.model_combo.setCurrentIndex(max(0, self.model_combo.findData(remembered)))
         self.browse_button = QPushButton("Model folder…")
         self.load_button = QPushButton("Load model")
         self.load_button.setToolTip("Load the patterns and decoder; refuses a model made for another rig")
@@ -179,18 +196,18 @@ class PatternsPanel(Panel):
         model, baseline = result
         self.baseline = baseline
         self.state.set_model(model)
-        self.ctx.settings.set("model", str(model.path) if Path(str(model.path)).name not in SHIPPED
-                              else Path(str(model.path)).name)
+        self.ctx.settings.set("model", str(model.path) if model_name(model) not in SHIPPED
+                              else model_name(model))
         metrics = model.sidecar.get("metrics", {}) if hasattr(model, "sidecar") else {}
         val = metrics.get("val_l_auto_uint8")
         self.model_label.setText(
-            f"<b>{Path(str(model.path)).name}</b> ({getattr(model, 'kind', 'ldae')}): {model.num_patterns} "
+            f"<b>{model_name(model)}</b> ({getattr(model, 'kind', 'ldae')}): {model.num_patterns} "
             f"patterns for rig {model.rig_name}, {model.num_leds} LEDs"
             + (f"; validation L_auto (8-bit) {val:.4f}" if isinstance(val, float) else "")
             + f"<br><small>{model.path} — sha256 {model.sha256[:12]}</small>")
-        columns = {f"learned ({Path(str(model.path)).name})": (self._float(model), model.patterns_uint8())}
+        columns = {f"learned ({model_name(model)})": (self._float(model), model.patterns_uint8())}
         if baseline is not None:
-            columns[f"PCA ({Path(str(baseline.path)).name})"] = (self._float(baseline),
+            columns[f"PCA ({model_name(baseline)})"] = (self._float(baseline),
                                                                  baseline.patterns_uint8())
         self.gallery.set_patterns(self.state.rig, columns)
         self.show_notice("" if baseline is not None else
@@ -198,7 +215,7 @@ class PatternsPanel(Panel):
                          "info")
         self._enable()
         log.info("model %s loaded (%d patterns)", model.path, model.num_patterns)
-        name = Path(str(model.path)).name
+        name = model_name(model)
         connected = self.state.client is not None
         self.mark(StepState.ATTENTION, f"{name} loaded — upload to the device" if connected
                   else f"{name} loaded — connect the device (step 1), then upload")

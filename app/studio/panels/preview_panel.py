@@ -2,8 +2,9 @@
 
 The viewport is ``widgets.relight_view.RelightView`` (moderngl, the pipeline's BRDF). When the
 session has ground-truth maps (a virtual capture) the comparison renders both with
-``pipeline.render.render_maps`` under one novel light and view, as the demo does, and shows
-PSNR and SSIM from ``pipeline.metrics.compare_renders``.
+``pipeline.render.render_maps`` under the demo's novel lights and view (``pipeline.demo``),
+on the reconstruction's texels as the demo scores them, and shows PSNR and SSIM from
+``pipeline.metrics.compare_renders``.
 """
 
 from __future__ import annotations
@@ -34,13 +35,52 @@ from widgets.map_viewer import MapViewer
 
 log = logging.getLogger("lumistage.studio.preview")
 
-# Novel lights and view for the comparison (not rig LEDs; the view is not the rig camera).
-COMPARE_LIGHTS = {
-    "point light, front-left above": "point:-80,-120,160",
-    "point light, grazing from the right": "point:180,20,60",
-    "disk light overhead, 40 mm radius": "disk:0,0,200,40",
-}
-COMPARE_VIEW = (60.0, -150.0, 220.0)
+def comparison_renders() -> list[tuple[str, object, tuple[float, float, float]]]:
+    """(name, light, view) of the comparison: the demo's novel lights and view, so the studio's
+    numbers are the demo's; a fallback set when this build has no ``pipeline.demo``."""
+    if has_part("pipeline.demo"):
+        import pipeline.demo as demo
+
+        if hasattr(demo, "NOVEL_RENDERS"):
+            return [(r.name, r.light, tuple(r.view)) for r in demo.NOVEL_RENDERS]
+    from pipeline.render import DiskLight, PointLight
+
+    view = (70.0, -150.0, 180.0)
+    return [("point-front-right", PointLight((60.0, -50.0, 150.0)), view),
+            ("disk-40mm-left", DiskLight((-70.0, -30.0, 160.0), 40.0), view)]
+
+
+def compare_job(_token, maps, truth, light, view):
+    """Renders of the ground truth and the reconstruction (on the reconstruction's texels, as the
+    demo scores them), their difference, and PSNR/SSIM from ``pipeline.metrics``."""
+    import dataclasses
+
+    render = need_attr("pipeline.render", "render_maps", "Rendering")
+    compare = need_attr("pipeline.metrics", "compare_renders", "Comparing renders")
+    test = render(maps, light, view)
+    if truth.shape == maps.shape and np.allclose(truth.extent_mm, maps.extent_mm):
+        ref = render(dataclasses.replace(truth, mask=maps.mask), light, view)
+    else:  # a ground truth at another resolution: render it, then resample to the maps' texels
+        ref = _resample(render(truth, light, view), test.shape[:2])
+        if maps.mask is not None:
+            ref = ref * maps.mask[..., None]
+    metrics = compare(ref, test)
+    scale = metrics["exposure_scale"]
+    disp = lambda x: np.round(np.clip(_srgb(x * scale), 0, 1) * 255).astype(np.uint8)  # noqa: E731
+    diff = np.abs(test - ref) * scale
+    diff8 = np.round(np.clip(diff * 4, 0, 1) * 255).astype(np.uint8)
+    return disp(ref), disp(test), diff8, metrics
+
+
+def compare_all_job(token, maps, truth, renders):
+    """Each (name, light, view) compared; the pictures of the first, the metrics of all."""
+    first, scores = None, []
+    for name, light, view in renders:
+        token.checkpoint()
+        ref, test, diff, metrics = compare_job(token, maps, truth, light, view)
+        first = first or (ref, test, diff)
+        scores.append({"name": name, **metrics})
+    return (*first, scores)
 
 
 def _resample(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -51,27 +91,17 @@ def _resample(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return cv2.resize(img, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
 
 
-def compare_job(_token, maps, truth, light_text: str, view):
-    """Renders of the ground truth, the reconstruction and their difference, with the metrics."""
-    render = need_attr("pipeline.render", "render_maps", "Rendering")
-    parse = need_attr("pipeline.render", "parse_light", "Rendering")
-    compare = need_attr("pipeline.metrics", "compare_renders", "Comparing renders")
-    light = parse(light_text)
-    test = render(maps, light, view)
-    ref = _resample(render(truth, light, view), test.shape[:2])
-    if maps.mask is not None:
-        ref = ref * maps.mask[..., None]
-    metrics = compare(ref, test)
-    scale = metrics["exposure_scale"]
-    disp = lambda x: np.round(np.clip(_srgb(x * scale), 0, 1) * 255).astype(np.uint8)  # noqa: E731
-    diff = np.abs(test - ref) * scale
-    diff8 = np.round(np.clip(diff * 4, 0, 1) * 255).astype(np.uint8)
-    return disp(ref), disp(test), diff8, metrics
-
-
 def _srgb(x: np.ndarray) -> np.ndarray:
     x = np.clip(x, 0.0, 1.0)
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def describe_light(light) -> str:
+    if hasattr(light, "radius"):
+        c = light.center
+        return f"disk r {light.radius:g} mm at ({c[0]:g}, {c[1]:g}, {c[2]:g})"
+    p = light.position
+    return f"point at ({p[0]:g}, {p[1]:g}, {p[2]:g})"
 
 
 class PreviewPanel(Panel):
@@ -96,11 +126,13 @@ class PreviewPanel(Panel):
         compare = QWidget()
         cl = QVBoxLayout(compare)
         self.light_combo = QComboBox()
-        for text, spec in COMPARE_LIGHTS.items():
-            self.light_combo.addItem(f"{text} ({spec})", spec)
+        self.renders = comparison_renders()
+        for i, (name, light, view) in enumerate(self.renders):
+            self.light_combo.addItem(f"{name}: {describe_light(light)}, view from {view} mm", i)
+        self.light_combo.addItem(f"all {len(self.renders)} (means, as lumistage demo reports them)", -1)
+        self.light_combo.setToolTip("The novel lights and view of lumistage demo")
         self.compare_button = QPushButton("Compare")
-        self.compare_button.setToolTip("Render ground truth and reconstruction under this light and a novel "
-                                       f"view at {COMPARE_VIEW} mm")
+        self.compare_button.setToolTip("Render ground truth and reconstruction under this light and view")
         self.compare_label = QLabel("no ground truth: the comparison needs a virtual-camera session")
         self.compare_label.setWordWrap(True)
         self.compare_canvases = [ImageCanvas(placeholder=t) for t in
@@ -254,16 +286,20 @@ class PreviewPanel(Panel):
             return
         self.compare_button.setEnabled(False)
         self.compare_label.setText("rendering…")
-        self.ctx.run("compare", compare_job, self.maps, self.truth, self.light_combo.currentData(),
-                     COMPARE_VIEW, on_return=self._compared,
+        index = self.light_combo.currentData()
+        chosen = self.renders if index < 0 else [self.renders[index]]
+        self.ctx.run("compare", compare_all_job, self.maps, self.truth, chosen, on_return=self._compared,
                      on_finish=lambda: self.compare_button.setEnabled(True), context="Comparison")
 
     def _compared(self, result) -> None:
-        ref, test, diff, metrics = result
+        ref, test, diff, scores = result
         for canvas, img in zip(self.compare_canvases, (ref, test, diff), strict=True):
             canvas.set_image(rgb_to_qimage(img))
-        self.last_metrics = metrics
-        self.compare_label.setText(f"PSNR {metrics['psnr_db']:.2f} dB, SSIM {metrics['ssim']:.3f} "
-                                   f"(sRGB display, exposure x{metrics['exposure_scale']:.3g}); "
-                                   f"light {self.light_combo.currentData()}, view {COMPARE_VIEW} mm")
+        psnr = float(np.mean([m["psnr_db"] for m in scores]))
+        ssim = float(np.mean([m["ssim"] for m in scores]))
+        self.last_metrics = {"psnr_db": psnr, "ssim": ssim, "renders": scores}
+        what = (self.light_combo.currentText() if len(scores) == 1 else
+                f"mean over {', '.join(m['name'] for m in scores)} (pictures: {scores[0]['name']})")
+        self.compare_label.setText(f"PSNR {psnr:.2f} dB, SSIM {ssim:.3f} (sRGB display, ground truth's "
+                                   f"99th percentile at white) — {what}")
         log.info("comparison: %s", self.compare_label.text())

@@ -109,7 +109,7 @@ class RigPanel(Panel):
         self.pattern_button = QPushButton("Show pattern")
         self.pattern_button.setToolTip("Upload the loaded model's pattern to slot 0 and show it")
         self.off_button = QPushButton("All off")
-        self.layout_view = LedLayoutView(title="what the LEDs show now (PWM / 255)")
+        self.layout_view = LedLayoutView(title="what the LEDs show now: PWM / 255, black 0 → yellow 1")
         self.layout_view.clicked.connect(self.led_spin.setValue)
         self.hover_label = QLabel("hover an LED to see its index, board and value")
 
