@@ -155,7 +155,7 @@ def test_capture_cancel_then_resume_keeps_the_photographs(window, qtbot, tmp_pat
 
     def on_event(event) -> None:
         seen.append(event)
-        if event.stage == "image" and len(cap.session.completed()) >= 3 and cap.worker is not None:
+        if getattr(event, "stage", "") == "image" and len(cap.session.completed()) >= 3 and cap.worker:
             cap.cancel()
 
     assert cap.start_button.isEnabled()

@@ -81,11 +81,12 @@ def measure_end_to_end(model_name: str, sample: str, resolution: int, binning: i
         for _ in _capture(folder, rig, load_sample(sample, resolution), olat=False, model=model_name,
                           binning=binning, seed=0, cancel=None, stage="capture"):
             pass
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         out = reconstruct_session(folder, Path(tmp) / "maps", device=device)
-        dt = time.perf_counter() - t
+        dt, dcpu = time.perf_counter() - t, time.process_time() - cpu
         pixels = int(load_maps(out).metadata["pixels_fitted"])
-    return {"pixels": pixels, "seconds": dt, "pixels_per_s": pixels / dt}
+    return {"pixels": pixels, "seconds": dt, "pixels_per_s": pixels / dt, "cpu_seconds": dcpu,
+            "pixels_per_cpu_s": pixels / max(dcpu, 1e-9)}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -110,5 +111,6 @@ def run(args: argparse.Namespace) -> int:
     if e2e is not None:
         print(f"reconstruct end to end ({args.sample}, {args.resolution}x{args.resolution} texels, binning "
               f"{args.binning}): {e2e['pixels']} pixels in {e2e['seconds']:.1f} s = "
-              f"{e2e['pixels_per_s']:.1f} pixels/s")
+              f"{e2e['pixels_per_s']:.1f} pixels/s (CPU time {e2e['cpu_seconds']:.1f} s = "
+              f"{e2e['pixels_per_cpu_s']:.1f} pixels per CPU-second)")
     return 0

@@ -22,7 +22,8 @@ from PySide6.QtCore import QElapsedTimer, QEventLoop, QTimer
 
 from app.studio.session_state import Step, StepState
 
-STEP_NAMES = ("connect to the virtual rig", "light one LED", "calibrate the camera", "load the shipped model mini-16",
+STEP_NAMES = ("connect to the virtual rig", "light one LED", "calibrate the camera",
+              "load the shipped model mini-16",
               "upload and verify the patterns", "preview one photograph", "capture a small session",
               "reconstruct the maps",
               "compare with the ground truth", "export")

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import inspect
 import logging
-import os
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -67,22 +66,6 @@ class CancelToken:
             self._progress(values if len(values) != 1 else values[0])
 
 
-WORKER_NICENESS = 0
-
-
-def _lower_priority() -> None:
-    """Workers yield the CPU to the GUI thread: raise this thread's niceness (Linux: per thread)."""
-    if not hasattr(os, "setpriority"):
-        return
-    tid = threading.get_native_id()
-    try:
-        current = os.getpriority(os.PRIO_PROCESS, tid)
-        if current < WORKER_NICENESS:
-            os.setpriority(os.PRIO_PROCESS, tid, WORKER_NICENESS)
-    except OSError:  # not permitted here: the GUI simply has no head start
-        pass
-
-
 class WorkerSignals(QObject):
     started = Signal()
     yielded = Signal(object)
@@ -120,7 +103,6 @@ class Worker(QRunnable):
         self.token.resume()
 
     def run(self) -> None:  # runs on the pool thread
-        _lower_priority()
         sig = self.signals
         sig.started.emit()
         try:

@@ -22,6 +22,10 @@ from pipeline.fit.model import NUM_PARAMS, PointGeometry, Terms, evaluate, rotat
 from pipeline.fit.nnls import gram, nnls2
 
 
+# shrink the working set once this share of it is still active (copying costs ~4 model ops)
+COMPACT_BELOW = 0.85
+
+
 @dataclass(frozen=True)
 class LmSettings:
     alpha_min: float = 0.005
@@ -105,7 +109,7 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
         active_w = ~state.converged[work]
         if not bool(active_w.any()):
             break
-        if int(active_w.sum()) < 0.6 * work.numel():
+        if int(active_w.sum()) < COMPACT_BELOW * work.numel():
             keep = torch.nonzero(active_w).squeeze(-1)
             work, wgeo, wy = work[keep], wgeo.select(keep), wy[keep]
             active_w = torch.ones(work.numel(), dtype=torch.bool, device=dev)

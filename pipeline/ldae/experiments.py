@@ -115,12 +115,14 @@ def figures(rig: Rig, out: str | Path, base: TrainConfig, counts: tuple[int, ...
                 "PCA+decoder": lambda x: pca.decode(pca.measure(x)),
                 "L-DAE pinv": lambda x: PinvDecoder(p_l, learned.net.mean)(x @ p_l.t()),
                 "PCA pinv": lambda x: PinvDecoder(p_p, pca.net.mean)(x @ p_p.t())}
-    peaks = torch.argsort(data.max(dim=1).values, descending=True)
-    pick = [int(peaks[0]), int(peaks[8]), int(peaks[32]), int(peaks[63])]  # sharp lobe .. diffuse
+    peak = data.max(dim=1).values
+    lit = torch.argsort(peak, descending=True)[:int((peak > 0).sum())]  # skip m = 0 (n.wo <= 0)
+    pick = [int(lit[i * (len(lit) - 1) // 3]) for i in range(4)]  # sharpest lobe .. most diffuse
     atomic_write_bytes(out / "fig6.png", png_bytes(_lumitexel_rows(rig, data, decoders, pick)))
     fig12_dec = {f"# = {n}": (lambda m: lambda x: m.decode(m.measure(x)))(models[f"learned-{n}"])
                  for n in counts}
-    atomic_write_bytes(out / "fig12.png", png_bytes(_lumitexel_rows(rig, data, fig12_dec, list(range(6)))))
+    six = [int(i) for i in lit[:: max(1, len(lit) // 6)][:6]]
+    atomic_write_bytes(out / "fig12.png", png_bytes(_lumitexel_rows(rig, data, fig12_dec, six)))
     (out / "figures.md").write_text(markdown(result), encoding="utf-8")
     return result
 

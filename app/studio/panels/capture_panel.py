@@ -87,8 +87,34 @@ class _TokenBridge:
         return self.token.cancelled()
 
 
-def capture_job(token, session, camera, client, bracket):
+class SessionReady:
+    """The first report of a capture job: the session it writes (created on the worker)."""
+
+    def __init__(self, session) -> None:
+        self.session = session
+
+
+def create_session(folder: Path, rig, model, camera, calibration):
+    """``Session.create`` for a patterns capture with the model's 8-bit patterns; the virtual
+    camera's sample becomes the session's ground truth."""
+    session_cls = need_attr("pipeline.acquisition.session", "Session", "Capture sessions")
+    return session_cls.create(
+        folder, rig=rig, kind="patterns", camera=camera.describe(), camera_model=camera.model,
+        patterns=model.patterns_uint8(),
+        model={"name": Path(str(model.path)).name, "path": str(model.path), "sha256": model.sha256,
+               "num_patterns": int(model.num_patterns)},
+        ground_truth=getattr(camera, "sample", None), calibration=calibration)
+
+
+def capture_job(token, session, camera, client, bracket, create: tuple | None = None):
+    """Worker job: create the session when ``create`` gives (folder, rig, model, calibration),
+    then ``run_capture``; each photograph is a progress report and a pause/cancel point."""
     run_capture = need_attr("pipeline.acquisition.capture", "run_capture", "Capturing")
+    if session is None:
+        folder, rig, model, calibration = create
+        session = create_session(folder, rig, model, camera, calibration)
+        log.info("session %s created (%d patterns)", folder, model.num_patterns)
+    yield SessionReady(session)
     yield from run_capture(session, camera, client, bracket=bracket, token=_TokenBridge(token))
     return session.folder
 
@@ -314,23 +340,7 @@ class CapturePanel(Panel):
         self.with_camera(lambda camera: self._create_and_run(folder, camera))
 
     def _create_and_run(self, folder: Path, camera) -> None:
-        session_cls = need_attr("pipeline.acquisition.session", "Session", "Capture sessions")
-        rig, model = self.state.rig, self.state.model
-        sample = getattr(camera, "sample", None)
-        cal = self.state.calibration_path
-        try:
-            session = session_cls.create(
-                folder, rig=rig, kind="patterns", camera=camera.describe(), camera_model=camera.model,
-                patterns=model.patterns_uint8(),
-                model={"name": Path(str(model.path)).name, "path": str(model.path), "sha256": model.sha256,
-                       "num_patterns": int(model.num_patterns)},
-                ground_truth=sample, calibration=cal)
-        except Exception as exc:
-            self.ctx.sink.report(exc, "Creating the session")
-            self.mark(StepState.ATTENTION, "the session could not be created")
-            return
-        log.info("session %s created (%d patterns)", folder, model.num_patterns)
-        self._run(session, camera)
+        self._run(None, camera, (folder, self.state.rig, self.state.model, self.state.calibration_path))
 
     def open_session(self, folder: Path) -> None:
         try:
@@ -365,21 +375,31 @@ class CapturePanel(Panel):
             return
         self.with_camera(lambda camera: self._run(self.session, camera))
 
-    def _run(self, session, camera) -> None:
-        self.session = session
-        self.state.set_session(session.folder)
-        self._fill_stack(session)
-        self.progress.begin(session.num_images, "capture")
+    def _run(self, session, camera, create: tuple | None = None) -> None:
+        """Capture into ``session``, or into a new one made on the worker from ``create``."""
+        if session is not None:
+            self._session_ready(session)
+        else:
+            self.stack.clear()
+        self.progress.begin(session.num_images if session is not None else 1, "capture")
         self.mark(StepState.RUNNING, "capturing")
         self.worker = self.ctx.run("capture", capture_job, session, camera, self.state.client,
-                                   self._bracket(), on_yield=self._event, on_return=self._done,
+                                   self._bracket(), create, on_yield=self._event, on_return=self._done,
                                    on_cancel=self._cancelled,
                                    on_error=lambda _e: self.mark(StepState.ATTENTION,
                                                                  "capture stopped — Resume to finish"),
                                    on_finish=self._finished, context="Capture")
         self._buttons()
 
+    def _session_ready(self, session) -> None:
+        self.session = session
+        self.state.set_session(session.folder)
+        self._fill_stack(session)
+
     def _event(self, event) -> None:
+        if isinstance(event, SessionReady):
+            self._session_ready(event.session)
+            return
         self.progress.report(event.done, event.total, event.message)
         if event.stage == "image" and event.index is not None:
             session = self.session

@@ -96,6 +96,11 @@ class ReconstructPanel(Panel):
         self.start_button.setEnabled(self.worker is None)
         if (Path(folder) / "maps" / "maps.json").exists():
             self._load_existing(Path(folder) / "maps")
+        else:
+            self.viewer.clear()
+            self.progress.end("not reconstructed yet")
+            if self.state.step_state(Step.RECONSTRUCT) != StepState.RUNNING:
+                self.mark(StepState.NOT_STARTED, "")
 
     def _load_existing(self, folder: Path) -> None:
         from pipeline.svbrdf import load_maps
