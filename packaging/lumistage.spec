@@ -12,7 +12,7 @@ ROOT = Path(SPECPATH).resolve().parent  # noqa: F821 (SPECPATH is set by PyInsta
 sys.path.insert(0, str(ROOT))
 WINDOWS = sys.platform == "win32"
 MACOS = sys.platform == "darwin"
-# A CUDA build of torch brings ~3 GB of NVIDIA libraries; they are dropped unless asked for.
+# A CUDA build of torch brings several GB of NVIDIA libraries; they are dropped unless asked for.
 KEEP_CUDA = os.environ.get("LUMISTAGE_PACKAGE_CUDA") == "1"
 
 hiddenimports = (

@@ -80,8 +80,8 @@ def resolve_device(device: str) -> str:
 def texel_grid(session: Any, resolution: int | None = None) -> TexelGrid:
     """The ground truth's grid for a virtual session; else the sample region at ``resolution``.
 
-    Without ``resolution`` the texel size is the camera's coarser pixel footprint at the
-    sample centre, so that every texel has a pixel of its own.
+    Without ``resolution`` the texel size is the camera's coarsest pixel footprint over
+    the sample (its 99th percentile), so that nearly every texel holds a pixel centre.
     """
     gt_path = session.manifest.get("ground_truth")
     if resolution is None and gt_path:
@@ -94,9 +94,10 @@ def texel_grid(session: Any, resolution: int | None = None) -> TexelGrid:
     extent = (cx - sx / 2, cy - sy / 2, cx + sx / 2, cy + sy / 2)
     if resolution is None:
         positions, valid = session.pixel_positions()
-        r, c = np.array(valid.shape) // 2
-        step = max(np.linalg.norm(positions[r, c + 1] - positions[r, c]),
-                   np.linalg.norm(positions[r + 1, c] - positions[r, c]))
+        dx = np.linalg.norm(np.diff(positions, axis=1), axis=-1)[valid[:, 1:] & valid[:, :-1]]
+        dy = np.linalg.norm(np.diff(positions, axis=0), axis=-1)[valid[1:] & valid[:-1]]
+        steps = np.concatenate([dx, dy])
+        step = float(np.percentile(steps, 99)) if steps.size else max(sx, sy) / 8
         resolution = max(8, int(np.floor(max(sx, sy) / max(step, 1e-6))))
     if not 1 <= resolution <= 8192:
         raise LumistageError(f"map resolution {resolution} is out of range (1 .. 8192)")
@@ -105,8 +106,17 @@ def texel_grid(session: Any, resolution: int | None = None) -> TexelGrid:
     return TexelGrid((h, w), extent)  # type: ignore[arg-type]
 
 
-def texel_pixels(camera_model: Any, grid: TexelGrid, valid: np.ndarray) -> np.ndarray:
-    """Flat index of the camera pixel under each texel centre (H, W); -1 where there is none."""
+def texel_pixels(camera_model: Any, grid: TexelGrid, valid: np.ndarray,
+                 positions: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Flat index of the camera pixel that stands for each texel (H, W); -1 where there is none.
+
+    Preferred: among the valid pixels whose plane point (``positions``) falls inside the
+    texel, the one closest to its centre, so the fit is of that texel's material. Texels
+    no pixel centre falls in (pixels coarser than texels) take the pixel the texel centre
+    projects into; with ``positions`` given, the second array returned says which texels
+    hold a pixel of their own (the maps' mask).
+    """
+    h, w = grid.shape
     uv = camera_model.project(grid.centres().reshape(-1, 3))
     col = np.floor(uv[:, 0] + 0.5).astype(np.int64)
     row = np.floor(uv[:, 1] + 0.5).astype(np.int64)
@@ -115,7 +125,23 @@ def texel_pixels(camera_model: Any, grid: TexelGrid, valid: np.ndarray) -> np.nd
     idx = np.where(inside, row * width + col, -1)
     ok = inside.copy()
     ok[inside] = valid.reshape(-1)[idx[inside]]
-    return np.where(ok, idx, -1).reshape(grid.shape)
+    best = np.where(ok, idx, -1)
+    own = ok.copy()
+    if positions is not None:
+        own[:] = False
+        pix = np.flatnonzero(valid.reshape(-1))
+        xy = positions.reshape(-1, 3)[pix, :2]
+        x0, y0, x1, y1 = grid.extent_mm
+        tc = np.floor((xy[:, 0] - x0) / (x1 - x0) * w).astype(np.int64)
+        tr = np.floor((y1 - xy[:, 1]) / (y1 - y0) * h).astype(np.int64)
+        on = (tc >= 0) & (tc < w) & (tr >= 0) & (tr < h)
+        pix, xy, texel = pix[on], xy[on], (tr * w + tc)[on]
+        dist = np.linalg.norm(xy - grid.centres().reshape(-1, 3)[texel, :2], axis=-1)
+        order = np.lexsort((dist, texel))
+        first_texel, first = np.unique(texel[order], return_index=True)
+        best[first_texel] = pix[order][first]
+        own[first_texel] = True
+    return best.reshape(grid.shape), own.reshape(grid.shape)
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -206,7 +232,8 @@ class _Plan:
         self.kind = session.kind
         self.grid = texel_grid(session, resolution)
         positions, valid = session.pixel_positions()
-        self.texel_pixel = texel_pixels(session.camera_model(), self.grid, valid)
+        self.texel_pixel, self.texel_measured = texel_pixels(session.camera_model(), self.grid, valid,
+                                                             positions)
         self.pixels = np.unique(self.texel_pixel[self.texel_pixel >= 0])
         if self.pixels.size == 0:
             raise LumistageError(f"{session.folder}: no camera pixel sees the sample region")
@@ -384,7 +411,7 @@ def _assemble(plan: _Plan, fits: dict[str, np.ndarray], seconds: float, device: 
         extent_mm=plan.grid.extent_mm,
         residual=take("residual", np.array(0.0)).astype(np.float32),
         flags=take("flags", np.array(0)).astype(np.uint32),
-        mask=mask.reshape(h, w),
+        mask=(mask & plan.texel_measured.reshape(-1)).reshape(h, w),
         metadata={
             "source": "lumistage reconstruct",
             "session": str(Path(plan.session.folder).resolve()),
@@ -395,7 +422,8 @@ def _assemble(plan: _Plan, fits: dict[str, np.ndarray], seconds: float, device: 
                                                       "sha256": plan.model.sha256},
             "calibration": plan.calibration.source,
             "pixels_fitted": int(plan.pixels.size),
-            "texel_to_pixel": "nearest camera pixel to the texel centre",
+            "texel_to_pixel": "the pixel inside the texel closest to its centre, else the pixel the "
+                              "centre projects into (then mask = 0)",
             "seconds": round(seconds, 3),
             "device": device,
         },

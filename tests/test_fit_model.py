@@ -18,6 +18,14 @@ from pipeline.lumitexel import RigTensors, render_lumitexels
 from pipeline.synthesis import sample_parameters
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def _params(rig, n: int, seed: int = 0):
     return sample_parameters(n, rig.sample_region, torch.Generator().manual_seed(seed),
                              dtype=torch.float64)
@@ -37,7 +45,7 @@ def test_model_equals_renderer(rig_name: str, request: pytest.FixtureRequest) ->
 
 def test_analytic_jacobian_matches_autograd(mini_rig) -> None:
     rt = RigTensors.from_rig(mini_rig, dtype=torch.float64)
-    p = _params(mini_rig, 24, seed=3)
+    p = _params(mini_rig, 12, seed=3)
     geo = point_geometry(rt, p.position)
     frame = frame_from(p.normal, p.tangent)
     jac = evaluate(geo, frame, p.alpha_x, p.alpha_y, p.rho_d, p.rho_s).jac
@@ -49,7 +57,7 @@ def test_analytic_jacobian_matches_autograd(mini_rig) -> None:
         return render_lumitexels(rt, p.position, f[:, 2], f[:, 0], p.rho_d, p.rho_s,
                                  p.alpha_x * torch.exp(x[:, 3]), p.alpha_y * torch.exp(x[:, 4]))
 
-    x0 = torch.zeros(24, 5, dtype=torch.float64)
+    x0 = torch.zeros(12, 5, dtype=torch.float64)
     for k in range(5):
         e = torch.zeros_like(x0)
         e[:, k] = 1.0

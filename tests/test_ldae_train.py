@@ -95,13 +95,23 @@ def test_pca_encoder_is_fixed_and_physical(tmp_path, mini_rig):
     assert np.allclose(net0.patterns.detach().numpy(), p)  # training did not move them
 
 
-def test_patterns_export_and_eval(tmp_path, mini_rig):
+@pytest.fixture(scope="module")
+def tiny_models(tmp_path_factory, mini_rig):
+    """A tiny learned and a tiny PCA model (20 steps each), shared by the tests below."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("ldae")
+    run_all(root / "r", tiny_config(steps=20), rig=mini_rig)
+    run_all(root / "p", tiny_config(steps=20, encoder="pca"), rig=mini_rig)
+    torch.set_num_threads(before)
+    return root / "r" / "model", root / "p" / "model"
+
+
+def test_patterns_export_and_eval(tmp_path, mini_rig, tiny_models):
     from pipeline.ldae.evaluate import evaluate
     from pipeline.ldae.patterns import export_patterns, read_patterns
 
-    run_all(tmp_path / "r", tiny_config(steps=20), rig=mini_rig)
-    run_all(tmp_path / "p", tiny_config(steps=20, encoder="pca"), rig=mini_rig)
-    model = load_model(tmp_path / "r" / "model", mini_rig)
+    model = load_model(tiny_models[0], mini_rig)
     doc = export_patterns(model, mini_rig, tmp_path / "pat", samples=100)
     arr, side = read_patterns(tmp_path / "pat", mini_rig)
     assert arr.dtype == np.uint8 and arr.shape == (4, 640)
@@ -109,7 +119,7 @@ def test_patterns_export_and_eval(tmp_path, mini_rig):
     assert len(list((tmp_path / "pat").glob("pattern_*.png"))) == 4
     assert side["encoded_mean"] == pytest.approx(list(model.encoded_mean()))
     assert set(doc["l_auto"]) >= {"float_patterns", "uint8_patterns"}
-    baseline = load_model(tmp_path / "p" / "model", mini_rig)
+    baseline = load_model(tiny_models[1], mini_rig)
     ev = evaluate(model, mini_rig, baseline, samples=200, seed=5, kappas=(0.0, 0.05))
     assert set(ev["l_auto"]) == {"ldae", "ldae_pinv", "pca_pinv", "pca_decoder", "mean"}
     for row in ev["l_auto"].values():
@@ -143,3 +153,19 @@ def test_rmsprop_update_rule():
     other.load_state_dict(state)
     assert other.param_groups[0]["lr"] == 1e-2
     assert torch.equal(other.state[0]["square_avg"], opt.state[0]["square_avg"])
+
+
+def test_cli_patterns_export_and_eval_json(tmp_path, tiny_models, capsys):
+    from app.cli.main import main
+
+    learned, pca = (str(p) for p in tiny_models)
+    assert main(["patterns", "export", learned, "--out", str(tmp_path / "pat"), "--samples", "50"]) == 0
+    assert len(list((tmp_path / "pat").glob("pattern_*.png"))) == 4
+    capsys.readouterr()
+    assert main(["eval", learned, "--baseline", pca, "--samples", "100", "--kappas", "0,0.1",
+                 "--json", "--device-torch", "cpu"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["format"] == "lumistage-ldae-eval" and doc["samples"] == 100
+    assert set(doc["l_auto"]) == {"ldae", "ldae_pinv", "pca_pinv", "pca_decoder", "mean"}
+    assert main(["eval", learned, "--rig", "kang2018-gt", "--samples", "10"]) == 1
+    assert "made for rig 'mini'" in capsys.readouterr().err

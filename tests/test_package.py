@@ -8,6 +8,7 @@ handlers are inside, and what a CPU build must not carry (CUDA, WebEngine, tests
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import tarfile
@@ -142,3 +143,19 @@ def test_archive_and_desktop_entry(exe: Path) -> None:
         assert keys["Exec"].startswith("lumistage studio") and keys["Terminal"] == "false"
         assert (APP / "lumistage.svg").read_text().lstrip().startswith("<?xml")
         assert os.access(APP / "install-desktop-entry.sh", os.X_OK)
+        if shutil.which("desktop-file-validate"):
+            res = subprocess.run(["desktop-file-validate", str(APP / "lumistage.desktop")],
+                                 capture_output=True, text=True)
+            assert res.returncode == 0 and not res.stdout.strip(), res.stdout + res.stderr
+
+
+def test_install_desktop_entry_script(exe: Path, tmp_path: Path) -> None:
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the desktop entry is for Linux desktops")
+    env = {**os.environ, "HOME": str(tmp_path), "XDG_DATA_HOME": str(tmp_path / "share")}
+    res = subprocess.run([str(APP / "install-desktop-entry.sh")], capture_output=True, text=True, env=env)
+    assert res.returncode == 0, res.stderr
+    entry = (tmp_path / "share" / "applications" / "lumistage.desktop").read_text()
+    assert f'Exec="{EXE}" studio' in entry and f"TryExec={EXE}" in entry
+    assert (tmp_path / "share" / "icons" / "hicolor" / "scalable" / "apps" / "lumistage.svg").is_file()
+    assert (tmp_path / ".local" / "bin" / "lumistage").resolve() == EXE.resolve()

@@ -90,12 +90,17 @@ def test_texel_pixels_see_their_texels(patterns_session):
     grid = texel_grid(s)
     assert grid.shape == (RESOLUTION, RESOLUTION) and grid.extent_mm == (-60, -60, 60, 60)
     positions, valid = s.pixel_positions()
-    tp = texel_pixels(s.camera_model(), grid, valid)
+    tp, own = texel_pixels(s.camera_model(), grid, valid)
     ok = tp >= 0
-    assert ok.mean() > 0.9
+    assert ok.mean() > 0.9 and np.array_equal(own, ok)
     seen = positions.reshape(-1, 3)[tp[ok]]
     # the pixel under a texel centre lies within one binned pixel footprint (< 8 mm) of it
     assert np.max(np.linalg.norm(seen - grid.centres()[ok], axis=-1)) < 8.0
+    # with the pixels' plane points, a texel takes a pixel that lies inside it where there is one
+    tp2, own2 = texel_pixels(s.camera_model(), grid, valid, positions)
+    inside = positions.reshape(-1, 3)[tp2[own2]]
+    lo, hi = grid.centres()[own2] - 10.0, grid.centres()[own2] + 10.0  # 20 mm texels
+    assert own2.mean() > 0.8 and np.all((inside[:, :2] >= lo[:, :2]) & (inside[:, :2] <= hi[:, :2]))
 
 
 def test_reconstruct_patterns_session(plain_maps):
@@ -224,3 +229,12 @@ def test_calibration_scales_the_albedo(patterns_session, plain_maps, tmp_path, m
     ratio = np.median(maps.rho_d[m] / np.maximum(plain.rho_d[m], 1e-6))
     assert 0.35 < ratio < 0.65  # the decoder is nonlinear, so only about half
     assert maps.metadata["calibration"].endswith("calibration.json")
+
+
+def test_bench_decode_figures_are_consistent():
+    from app.cli.bench_reconstruct import measure_decode
+
+    r = measure_decode("mini-16", 256, 1, "cpu")
+    assert r["batch"] == 256 and r["decode_lumitexels_per_s"] > 0 and r["bare_decoder_lumitexels_per_s"] > 0
+    assert r["glue_fraction"] == pytest.approx(
+        1 - r["decode_lumitexels_per_s"] / r["bare_decoder_lumitexels_per_s"], abs=1e-9)

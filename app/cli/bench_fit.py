@@ -19,6 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise", type=float, default=0.0, help="multiplicative noise sigma, e.g. 0.01")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--rounds", type=int, default=6,
+                   help="interleave the two fitters in this many rounds (fair under varying load)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32",
                    help="precision of the batched fitter (default float32)")
     p.add_argument("--device-torch", dest="torch_device", default="cpu", help="cpu, cuda, auto")
@@ -81,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
 
     from app.cli.common import print_json, torch_device
     from pipeline.errors import LumistageError
-    from pipeline.fit import fit_lumitexels
+    from pipeline.fit import FitResult, fit_lumitexels
     from pipeline.fit.synthetic import synthetic_set
     from pipeline.rig import load_rig
 
@@ -101,26 +103,42 @@ def run(args: argparse.Namespace) -> int:
 
     dtype = getattr(torch, args.dtype)
     fit_lumitexels(rig, lum[:16], pos[:16], device=device, dtype=dtype)  # warm up
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    result = fit_lumitexels(rig, lum, pos, device=device, dtype=dtype)
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-    t_batched = time.perf_counter() - t0
+    # Interleave the two fitters in rounds so that a change of machine load (this is a
+    # shared machine) affects both timings alike.
+    rounds = max(1, min(args.rounds, k)) if k > 0 else 1
+    b_cuts = np.linspace(0, n, rounds + 1).astype(int)
+    s_cuts = np.linspace(0, k, rounds + 1).astype(int)
+    parts, t_batched, t_scipy = [], 0.0, 0.0
+    scipy_parts: list[tuple[dict[str, Any], Any]] = []
+    for r in range(rounds):
+        b = slice(b_cuts[r], b_cuts[r + 1])
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        parts.append(fit_lumitexels(rig, lum[b], pos[b], device=device, dtype=dtype))
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        t_batched += time.perf_counter() - t0
+        sl = slice(s_cuts[r], s_cuts[r + 1])
+        if k > 0 and sl.stop > sl.start:
+            fit_s, dt_s, res_s = _scipy_fit(rig, lum[sl], pos[sl])
+            t_scipy += dt_s
+            scipy_parts.append((fit_s, res_s))
+    result = FitResult.concatenate(parts)
     batched_all = _errors(truth, result.arrays(), result.residual)
     bps = n / t_batched
     report: dict[str, Any] = {
         "rig": rig.name, "num_leds": rig.num_leds, "device": device, "dtype": args.dtype,
         "threads": torch.get_num_threads(), "noise": args.noise, "seed": args.seed,
-        "points": n, "scipy_points": k, "batched_points_per_s": bps,
+        "points": n, "scipy_points": k, "rounds": rounds, "batched_points_per_s": bps,
         "batched_seconds_per_1m_points_extrapolated": 1e6 / bps, "batched": batched_all,
     }
     rows = [("batched (all points)", batched_all)]
     if k > 0:
         sub = {kk: v[:k] for kk, v in truth.items()}
         batched_sub = _errors(sub, result.take(slice(0, k)).arrays(), result.residual[:k])
-        scipy_fit, t_scipy, scipy_res = _scipy_fit(rig, lum[:k], pos[:k])
+        scipy_fit = {name: np.concatenate([f[name] for f, _ in scipy_parts]) for name in scipy_parts[0][0]}
+        scipy_res = np.concatenate([res for _, res in scipy_parts])
         scipy_errs = _errors(sub, scipy_fit, scipy_res)
         sps = k / t_scipy
         report.update({"scipy_points_per_s": sps, "speedup": bps / sps,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 # pipeline.demo's defaults, repeated so that `lumistage --help` does not import torch
-DEFAULT_SAMPLE, DEFAULT_RESOLUTION, DEFAULT_BINNING = "brushed-metal", 64, 2
+DEFAULT_SAMPLE, DEFAULT_RESOLUTION, DEFAULT_BINNING = "brushed-metal", 48, 2
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

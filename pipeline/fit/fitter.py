@@ -187,13 +187,18 @@ def _fit_grey(geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
     retry = torch.nonzero(rel > threshold).squeeze(-1)
     if retry.numel() == 0:
         return state
-    sub_geo, sub_y = geo.select(retry), y[retry]
+    # all fall-back starts of all poor points in one batch: one LM run, not one per start
+    k, m = len(starts) - 1, retry.numel()
+    rep = retry.repeat(k)
+    alts = [alt.take(retry) for alt in starts[1:]]
+    stacked = LmState(*(torch.cat([getattr(a, f) for a in alts]) for f in LmState.__dataclass_fields__))
+    cand = levenberg_marquardt(geo.select(rep), y[rep], stacked, settings, cancel)
     best = state.take(retry)
-    for alt in starts[1:]:
-        cand = levenberg_marquardt(sub_geo, sub_y, alt.take(retry), settings, cancel)
-        better = cand.cost < best.cost
+    for j in range(k):
+        c = cand.take(torch.arange(j * m, (j + 1) * m, device=y.device))
+        better = c.cost < best.cost
         for f in best.__dataclass_fields__:
-            getattr(best, f)[better] = getattr(cand, f)[better]
+            getattr(best, f)[better] = getattr(c, f)[better]
     for f in state.__dataclass_fields__:
         getattr(state, f)[retry] = getattr(best, f)
     return state

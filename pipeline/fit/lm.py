@@ -21,7 +21,6 @@ from pipeline.errors import CancelledError
 from pipeline.fit.model import NUM_PARAMS, PointGeometry, Terms, evaluate, rotate_frames
 from pipeline.fit.nnls import gram, nnls2
 
-
 # shrink the working set once this share of it is still active (copying costs ~4 model ops)
 COMPACT_BELOW = 0.85
 
