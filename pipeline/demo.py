@@ -72,8 +72,9 @@ def _atomic_json(path: Path, doc: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def _capture(folder: Path, rig: Any, sample: SvbrdfMaps, *, olat: bool, model: str, binning: int, seed: int,
-             cancel: Callable[[], bool] | None, stage: str, olat_rig: Any = None) -> Iterator[DemoEvent]:
+def capture_virtual(folder: Path, rig: Any, sample: SvbrdfMaps, *, olat: bool, model: str, binning: int,
+                    seed: int, cancel: Callable[[], bool] | None, stage: str, olat_rig: Any = None
+                    ) -> Iterator[DemoEvent]:
     """One virtual capture into ``folder`` (resumed if a previous run left it unfinished)."""
     from pipeline.acquisition.capture import CaptureToken, run_capture
     from pipeline.acquisition.geometry import PinholeCamera
@@ -243,12 +244,12 @@ def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, model: str 
     def from_reconstruct(stage: str) -> Callable[[Any], DemoEvent]:
         return lambda ev: DemoEvent(stage, ev.done, ev.total, ev.message)
 
-    yield from timed("capture", _capture(out / "session", rig, truth, olat=False, model=model,
+    yield from timed("capture", capture_virtual(out / "session", rig, truth, olat=False, model=model,
                                          binning=binning, seed=seed, cancel=cancel, stage="capture"),
                      lambda e: e)
     yield from timed("reconstruct", reconstruct_steps(out / "session", out / "maps", device, cancel=cancel),
                      from_reconstruct("reconstruct"))
-    yield from timed("olat_capture", _capture(out / "olat-session", rig, truth, olat=True, model=model,
+    yield from timed("olat_capture", capture_virtual(out / "olat-session", rig, truth, olat=True, model=model,
                                               binning=binning, seed=seed + 1, cancel=cancel,
                                               stage="olat-capture", olat_rig=olat_rig), lambda e: e)
     yield from timed("olat_fit", reconstruct_steps(out / "olat-session", out / "olat-maps", device,

@@ -70,7 +70,7 @@ def measure_end_to_end(model_name: str, sample: str, resolution: int, binning: i
     from pathlib import Path
 
     from pipeline.acquisition.samples import load_sample
-    from pipeline.demo import _capture
+    from pipeline.demo import capture_virtual
     from pipeline.reconstruct import reconstruct_session
     from pipeline.rig import load_rig
     from pipeline.svbrdf import load_maps
@@ -78,7 +78,7 @@ def measure_end_to_end(model_name: str, sample: str, resolution: int, binning: i
     rig = load_rig("mini")
     with tempfile.TemporaryDirectory(prefix="lumistage-bench-") as tmp:
         folder = Path(tmp) / "session"
-        for _ in _capture(folder, rig, load_sample(sample, resolution), olat=False, model=model_name,
+        for _ in capture_virtual(folder, rig, load_sample(sample, resolution), olat=False, model=model_name,
                           binning=binning, seed=0, cancel=None, stage="capture"):
             pass
         t, cpu = time.perf_counter(), time.process_time()

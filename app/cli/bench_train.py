@@ -13,6 +13,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=10.0, help="time per rig and device")
     p.add_argument("--device-torch", dest="torch_device", action="append",
                    help="device(s) (default: cpu, and cuda when present)")
+    p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=run)
 
@@ -23,6 +24,8 @@ def run(args: argparse.Namespace) -> int:
     from app.cli.common import print_json
     from pipeline.ldae.bench import measure_training
 
+    if args.threads:
+        torch.set_num_threads(args.threads)
     devices = args.torch_device or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     rows = [measure_training(r, d, args.patterns, args.batch, args.seconds)
             for r in (args.rig or ["mini", "kang2018"]) for d in devices]

@@ -76,7 +76,7 @@ def _normal_equations(geo: PointGeometry, y: torch.Tensor, s: LmState
                       ) -> tuple[torch.Tensor, torch.Tensor]:
     terms = evaluate(geo, s.frame, torch.exp(s.log_ax), torch.exp(s.log_ay), s.rho_d, s.rho_s)
     assert terms.jac is not None
-    jac = torch.cat([terms.jac, terms.md.unsqueeze(1), terms.ms.unsqueeze(1)], dim=1)  # (n, 7, c)
+    jac = terms.jac  # (n, 7, c)
     r = s.rho_d.unsqueeze(-1) * terms.md + s.rho_s.unsqueeze(-1) * terms.ms - y
     jtj = torch.bmm(jac, jac.transpose(1, 2))
     g = torch.bmm(jac, r.unsqueeze(-1)).squeeze(-1)

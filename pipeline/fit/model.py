@@ -37,13 +37,14 @@ class PointGeometry:
     wo: torch.Tensor  # (N, 3) world view directions
     led_factor: torch.Tensor  # (N, c) E Ψ max(0, cos θ_l) / r², times the sample weight
     fresnel: torch.Tensor  # (N, c) Schlick F(ωi·h)
+    spec_factor: torch.Tensor  # (N, c) led_factor · fresnel
 
     def __len__(self) -> int:
         return int(self.wo.shape[0])
 
     def select(self, idx: torch.Tensor) -> PointGeometry:
         return PointGeometry(self.wi[idx], self.h[idx], self.wo[idx], self.led_factor[idx],
-                             self.fresnel[idx])
+                             self.fresnel[idx], self.spec_factor[idx])
 
 
 def point_geometry(rig: RigTensors, position: torch.Tensor, weight: torch.Tensor | None = None
@@ -65,7 +66,7 @@ def point_geometry(rig: RigTensors, position: torch.Tensor, weight: torch.Tensor
     c = torch.clamp(torch.sum(wi * h, dim=-1), 0.0, 1.0)
     fresnel = F0 + (1.0 - F0) * (1.0 - c) ** 5
     return PointGeometry(wi.transpose(1, 2).contiguous(), h.transpose(1, 2).contiguous(), wo,
-                         factor, fresnel)
+                         factor, fresnel, factor * fresnel)
 
 
 @dataclass
@@ -74,7 +75,7 @@ class Terms:
 
     md: torch.Tensor
     ms: torch.Tensor
-    jac: torch.Tensor | None = None  # (N, 5, c): ∂(ρd Md + ρs Ms)/∂(ω, ln α) at given ρ
+    jac: torch.Tensor | None = None  # (N, 7, c): ∂(ρd Md + ρs Ms)/∂(ω, ln α, ρd, ρs) at given ρ
 
 
 def _smith_g1(a2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -92,37 +93,39 @@ def evaluate(geo: PointGeometry, frame: torch.Tensor, alpha_x: torch.Tensor, alp
     hx, hy, hz = hl.unbind(1)
     wx, wy, wz = wl.unbind(1)
     cos_o = wol[:, 2]
-    vis_o = (cos_o > 0).to(frame.dtype).unsqueeze(-1)
+    vis_o = (cos_o > 0).to(frame.dtype)  # (N,)
     ax2 = (alpha_x * alpha_x).unsqueeze(-1)
     ay2 = (alpha_y * alpha_y).unsqueeze(-1)
+    inv_ax2, inv_ay2 = 1.0 / ax2, 1.0 / ay2
 
-    lit_i = (wz > 0).to(frame.dtype)
-    lit = lit_i * (hz > 0).to(frame.dtype)
-    fl = geo.led_factor * vis_o
-    md = fl * torch.clamp(wz, min=0) * (1.0 / math.pi)
+    # ωi·n > 0 and ωo·n > 0 imply h·n > 0, so one mask covers D's support as well
+    lit = (wz > 0).to(frame.dtype)
+    md = geo.led_factor * torch.clamp(wz, min=0) * (vis_o * (1.0 / math.pi)).unsqueeze(-1)
 
-    s = hx * hx / ax2 + hy * hy / ay2 + hz * hz
-    d = (1.0 / math.pi) / ((alpha_x * alpha_y).unsqueeze(-1) * s * s)
+    s = hx * hx * inv_ax2 + hy * hy * inv_ay2 + hz * hz
+    inv_s = 1.0 / s
     # below the horizon the lobe is masked out; the clamp only keeps the arithmetic finite
     wz_c = torch.clamp(wz, min=1e-6)
-    wz2 = wz_c * wz_c
-    a2i = (ax2 * wx * wx + ay2 * wy * wy) / wz2
-    g1i, kgi = _smith_g1(a2i)
+    inv_wz2 = 1.0 / (wz_c * wz_c)
+    a2i = (ax2 * wx * wx + ay2 * wy * wy) * inv_wz2
+    sqi = torch.sqrt(1.0 + a2i)
+    g1i = 2.0 / (1.0 + sqi)
     woz2 = torch.clamp(cos_o * cos_o, min=_EPS)
     a2o = (ax2.squeeze(-1) * wol[:, 0] ** 2 + ay2.squeeze(-1) * wol[:, 1] ** 2) / woz2
     g1o, kgo = _smith_g1(a2o)
-    point = (g1o / (4.0 * torch.clamp(cos_o, min=_EPS))).unsqueeze(-1)
-    ms = (fl * lit) * geo.fresnel * d * g1i * point
+    # per point: G1(ωo) / (4 cos θo) and D's 1 / (π αx αy)
+    point = vis_o * g1o / (4.0 * torch.clamp(cos_o, min=_EPS) * math.pi * alpha_x * alpha_y)
+    ms = geo.spec_factor * lit * g1i * (inv_s * inv_s) * point.unsqueeze(-1)
     if rho_d is None or rho_s is None:
         return Terms(md, ms)
 
     # ∂ln(spec)/∂ω_k: from D through h, from G1(ωi) through ωi, from G1(ωo)/cos_o (per point)
-    u = 4.0 / s
-    inv_ax2, inv_ay2 = 1.0 / ax2, 1.0 / ay2
-    gi = 2.0 * kgi
-    dls_x = u * hy * hz * (1.0 - inv_ay2) + gi * wy / wz_c * (ay2 + a2i)
-    dls_y = u * hx * hz * (inv_ax2 - 1.0) - gi * wx / wz_c * (ax2 + a2i)
-    dls_z = u * hx * hy * (inv_ay2 - inv_ax2) + gi * wx * wy * (ax2 - ay2) / wz2
+    u = 4.0 * inv_s
+    gi = -1.0 / (sqi * (1.0 + sqi))  # 2 ∂ln G1/∂a²
+    gw = gi / wz_c
+    dls_x = u * hy * hz * (1.0 - inv_ay2) + gw * wy * (ay2 + a2i)
+    dls_y = u * hx * hz * (inv_ax2 - 1.0) - gw * wx * (ax2 + a2i)
+    dls_z = u * hx * hy * (inv_ay2 - inv_ax2) + gi * wx * wy * (ax2 - ay2) * inv_wz2
     ox, oy, oz = wol.unbind(-1)
     oz_safe = torch.where(oz > 0, oz, torch.ones_like(oz))
     ax2p, ay2p = ax2.squeeze(-1), ay2.squeeze(-1)
@@ -131,19 +134,19 @@ def evaluate(geo: PointGeometry, frame: torch.Tensor, alpha_x: torch.Tensor, alp
     dpo_x = go * oy / oz_safe * (ay2p + a2o) + oy / oz_safe
     dpo_y = -go * ox / oz_safe * (ax2p + a2o) - ox / oz_safe
     dpo_z = go * ox * oy * (ax2p - ay2p) / woz2
-    dls_ax = u * hx * hx * inv_ax2 - 1.0 + gi * ax2 * wx * wx / wz2 + (go * ax2p * ox * ox / woz2
-                                                                       ).unsqueeze(-1)
-    dls_ay = u * hy * hy * inv_ay2 - 1.0 + gi * ay2 * wy * wy / wz2 + (go * ay2p * oy * oy / woz2
-                                                                       ).unsqueeze(-1)
+    giw = gi * inv_wz2
+    dls_ax = u * hx * hx * inv_ax2 + giw * ax2 * wx * wx + (go * ax2p * ox * ox / woz2 - 1.0).unsqueeze(-1)
+    dls_ay = u * hy * hy * inv_ay2 + giw * ay2 * wy * wy + (go * ay2p * oy * oy / woz2 - 1.0).unsqueeze(-1)
     spec = ms * rho_s.unsqueeze(-1)
-    diff = fl * lit_i * (rho_d.unsqueeze(-1) / math.pi)
-    jac = torch.stack([
-        spec * (dls_x + dpo_x.unsqueeze(-1)) - diff * wy,
-        spec * (dls_y + dpo_y.unsqueeze(-1)) + diff * wx,
-        spec * (dls_z + dpo_z.unsqueeze(-1)),
-        spec * dls_ax,
-        spec * dls_ay,
-    ], dim=1)
+    diff = geo.led_factor * lit * (vis_o * rho_d / math.pi).unsqueeze(-1)
+    jac = torch.empty(md.shape[0], NUM_PARAMS, md.shape[1], dtype=md.dtype, device=md.device)
+    jac[:, 0] = spec * (dls_x + dpo_x.unsqueeze(-1)) - diff * wy
+    jac[:, 1] = spec * (dls_y + dpo_y.unsqueeze(-1)) + diff * wx
+    jac[:, 2] = spec * (dls_z + dpo_z.unsqueeze(-1))
+    jac[:, 3] = spec * dls_ax
+    jac[:, 4] = spec * dls_ay
+    jac[:, 5] = md
+    jac[:, 6] = ms
     return Terms(md, ms, jac)
 
 
