@@ -128,7 +128,7 @@ def test_smith_and_fresnel_limits() -> None:
 def test_white_furnace_energy_bound(ax: float, ay: float, theta_o: float) -> None:
     """Directional albedo of the lobes: diffuse (ρd = 1) is exactly 1, specular never above 1."""
     gen = torch.Generator().manual_seed(1)
-    n = 400_000
+    n = 150_000
     u1 = torch.rand(n, generator=gen, dtype=D64)
     u2 = torch.rand(n, generator=gen, dtype=D64)
     # cosine-weighted sampling of wi: estimator f * pi

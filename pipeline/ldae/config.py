@@ -36,8 +36,10 @@ class TrainConfig:
     distribution: str = "anisotropic"
     encoder: str = "learned"  # "learned" or "pca" (fixed PCA patterns, Sec. 8.2)
     pca_samples: int = 50_000
-    quantize_in_loop: bool = False  # beyond the paper: 8-bit patterns, straight-through
-    noise_in_loop: float = 0.0  # beyond the paper: relative Gaussian noise κ on measurements
+    # Beyond the paper (on by default: measured better, docs/ldae.md): train through the
+    # 8-bit patterns (straight-through) and with relative Gaussian noise κ on measurements.
+    quantize_in_loop: bool = True
+    noise_in_loop: float = 0.01
     report_every: int = 100
     validate_every: int = 2_000
     checkpoint_every: int = 2_000

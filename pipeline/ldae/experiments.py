@@ -30,8 +30,9 @@ Log = Callable[[str], None]
 
 def run_specs(base: TrainConfig, counts: tuple[int, ...], main: int, kappa_in_loop: float
               ) -> dict[str, TrainConfig]:
-    specs = {f"learned-{n}": replace(base, num_patterns=n, encoder="learned") for n in counts}
-    specs[f"pca-{main}"] = replace(base, num_patterns=main, encoder="pca")
+    paper = replace(base, quantize_in_loop=False, noise_in_loop=0.0)  # Sec. 7's recipe
+    specs = {f"learned-{n}": replace(paper, num_patterns=n, encoder="learned") for n in counts}
+    specs[f"pca-{main}"] = replace(paper, num_patterns=main, encoder="pca")
     specs[f"learned-{main}-inloop"] = replace(base, num_patterns=main, encoder="learned",
                                               quantize_in_loop=True, noise_in_loop=kappa_in_loop)
     return specs
