@@ -9,6 +9,14 @@ import pytest
 os.environ.setdefault("LUMISTAGE_TEST", "1")
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    # One torch thread: on a shared 2-core machine, two threads per test process
+    # oversubscribe the cores and made some tests ten times slower.
+    import torch
+
+    torch.set_num_threads(1)
+
+
 @pytest.fixture(autouse=True)
 def _seeded() -> None:
     import numpy as np

@@ -129,7 +129,18 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
         floor = 1e-9 * torch.clamp(diag.mean(dim=1, keepdim=True), min=1e-30)
         damp = torch.clamp(diag, min=0) + floor
         a = h + (lam[work].unsqueeze(-1) * damp).unsqueeze(-1) * eye
-        delta = -torch.linalg.solve(a + 1e-30 * eye, g[work])
+        gw = g[work]
+        delta = -torch.linalg.solve(a + 1e-30 * eye, gw)
+        # a roughness on its bound that the step pushes further out is held fixed and the
+        # step re-solved without it (otherwise clipping spoils the step of the others)
+        la = torch.stack([ws.log_ax, ws.log_ay], dim=-1)
+        held = ((la <= lo + 1e-6) & (delta[:, 3:5] < 0)) | ((la >= hi - 1e-6) & (delta[:, 3:5] > 0))
+        if bool(held.any()):
+            free = torch.ones_like(delta, dtype=torch.bool)
+            free[:, 3:5] = ~held
+            mask = (free.unsqueeze(-1) & free.unsqueeze(-2)).to(dt)
+            a_held = a * mask + eye * (~free).to(dt).unsqueeze(-1)
+            delta = -torch.linalg.solve(a_held + 1e-30 * eye, gw * free.to(dt))
         delta = torch.nan_to_num(delta, nan=0.0, posinf=0.0, neginf=0.0)
 
         omega = delta[:, :3]
