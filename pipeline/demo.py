@@ -317,17 +317,6 @@ def run_demo(out: str | Path, sample: str = DEFAULT_SAMPLE, **kwargs: Any) -> di
 
 def read_report(path: str | Path) -> dict[str, Any]:
     """Read a demo report, checking its format and version."""
-    from pipeline.errors import FileFormatError
+    from pipeline.fileio import read_json
 
-    path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise LumistageError(f"{path}: no demo report") from None
-    except json.JSONDecodeError as exc:
-        raise FileFormatError(path, f"line {exc.lineno}", exc.msg) from None
-    if doc.get("format") != REPORT_FORMAT:
-        raise FileFormatError(path, "format", f"must be {REPORT_FORMAT!r}")
-    if doc.get("version") != REPORT_VERSION:
-        raise FileFormatError(path, "version", f"{doc.get('version')!r} is not supported")
-    return doc
+    return read_json(path, REPORT_FORMAT, REPORT_VERSION, missing=f"{path}: no demo report")

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from pipeline.errors import CancelledError, FileFormatError, LumistageError
+from pipeline.fileio import atomic_write_json, load_json_object
 from pipeline.svbrdf import SvbrdfMaps, save_maps
 
 STATE_FORMAT = "lumistage-reconstruct-state"
@@ -85,7 +86,7 @@ def texel_grid(session: Any, resolution: int | None = None) -> TexelGrid:
     """
     gt_path = session.manifest.get("ground_truth")
     if resolution is None and gt_path:
-        doc = _read_json(session.folder / gt_path / "maps.json")
+        doc = load_json_object(session.folder / gt_path / "maps.json")
         w, h = doc["size"]
         return TexelGrid((int(h), int(w)), tuple(float(v) for v in doc["extent_mm"]))  # type: ignore[arg-type]
     region = session.rig().sample_region
@@ -142,21 +143,6 @@ def texel_pixels(camera_model: Any, grid: TexelGrid, valid: np.ndarray,
         best[first_texel] = pix[order][first]
         own[first_texel] = True
     return best.reshape(grid.shape), own.reshape(grid.shape)
-
-
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise LumistageError(f"{path}: file not found") from None
-    except json.JSONDecodeError as exc:
-        raise FileFormatError(path, f"line {exc.lineno}", exc.msg) from None
-
-
-def _atomic_json(path: Path, doc: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
 
 
 def _atomic_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -340,11 +326,11 @@ def reconstruct_steps(
     if partial.exists():
         old = None
         with contextlib.suppress(LumistageError):
-            old = _read_json(partial / "state.json")
+            old = load_json_object(partial / "state.json")
         if not resume or old != state:
             shutil.rmtree(partial)
     partial.mkdir(parents=True, exist_ok=True)
-    _atomic_json(partial / "state.json", state)
+    atomic_write_json(partial / "state.json", state)
 
     total = int(plan.pixels.size)
     starts = list(range(0, total, chunk_pixels))

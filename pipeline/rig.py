@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import FileFormatError, LumistageError
+from pipeline.fileio import load_json_object
 from pipeline.resources import resource_path
 
 RIG_FORMAT = "lumistage-rig"
@@ -433,12 +434,7 @@ def load_rig(name_or_path: str | Path) -> Rig:
         path = candidate
     if not path.exists():
         raise LumistageError(f"{path}: rig file not found")
-    try:
-        raw = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise FileFormatError(path, f"line {exc.lineno} column {exc.colno}", exc.msg) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise LumistageError(f"{path}: cannot read rig file: {exc}") from None
+    raw = load_json_object(path)
     return rig_from_dict(raw, str(path))
 
 

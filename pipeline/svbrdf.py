@@ -28,6 +28,7 @@ import numpy as np
 
 from pipeline.errors import FileFormatError, LumistageError
 from pipeline.exr import read_exr, write_exr
+from pipeline.fileio import atomic_write_text, read_json
 
 MAPS_FORMAT = "lumistage-maps"
 MAPS_VERSION = 1
@@ -145,9 +146,7 @@ def save_maps(maps: SvbrdfMaps, folder: str | Path, previews: bool = True) -> Pa
         },
         "metadata": maps.metadata,
     }
-    tmp = folder / ".maps.json.tmp"
-    tmp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-    tmp.replace(folder / "maps.json")
+    atomic_write_text(folder / "maps.json", json.dumps(doc, indent=2) + "\n")
     return folder
 
 
@@ -155,16 +154,8 @@ def load_maps(folder: str | Path) -> SvbrdfMaps:
     """Read a maps folder written by ``save_maps``; a bad folder names the file and field."""
     folder = Path(folder)
     meta_path = folder / "maps.json"
-    if not meta_path.exists():
-        raise LumistageError(f"{folder}: not a Lumistage maps folder (no maps.json)")
-    try:
-        doc = json.loads(meta_path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise FileFormatError(meta_path, f"line {exc.lineno}", exc.msg) from None
-    if doc.get("format") != MAPS_FORMAT:
-        raise FileFormatError(meta_path, "format", f"must be {MAPS_FORMAT!r}")
-    if doc.get("version") != MAPS_VERSION:
-        raise FileFormatError(meta_path, "version", f"{doc.get('version')!r} is not supported")
+    doc = read_json(meta_path, MAPS_FORMAT, MAPS_VERSION,
+                    missing=f"{folder}: not a Lumistage maps folder (no maps.json)")
     extent = doc.get("extent_mm")
     if not (isinstance(extent, list) and len(extent) == 4):
         raise FileFormatError(meta_path, "extent_mm", "must be [x0, y0, x1, y1]")

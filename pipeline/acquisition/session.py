@@ -25,7 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.acquisition.fileio import (
+from pipeline.acquisition.geometry import PinholeCamera, pixel_positions
+from pipeline.errors import FileFormatError, LumistageError
+from pipeline.fileio import (
     atomic_write_json,
     atomic_write_text,
     field,
@@ -33,8 +35,6 @@ from pipeline.acquisition.fileio import (
     sha256_file,
     utc_now,
 )
-from pipeline.acquisition.geometry import PinholeCamera, pixel_positions
-from pipeline.errors import FileFormatError, LumistageError
 from pipeline.rig import Rig, SampleRegion, load_rig
 from pipeline.svbrdf import SvbrdfMaps, load_maps, save_maps
 

@@ -10,9 +10,10 @@ from typing import Any
 import torch
 
 from pipeline.errors import FileFormatError, LumistageError
+from pipeline.fileio import atomic_write_bytes, atomic_write_json
 from pipeline.ldae.config import TrainConfig
 from pipeline.ldae.model import LdaeNet
-from pipeline.ldae.modelio import atomic_write_bytes, atomic_write_json, read_tensors, tensors_to_bytes
+from pipeline.ldae.modelio import read_tensors, tensors_to_bytes
 from pipeline.ldae.optim import RmsProp
 from pipeline.rig import Rig
 

@@ -17,9 +17,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from pipeline.fileio import atomic_write_bytes, atomic_write_json
 from pipeline.ldae.config import TrainConfig
 from pipeline.ldae.evaluate import EVAL_SEED, KAPPAS, PinvDecoder, evaluate
-from pipeline.ldae.modelio import atomic_write_bytes, atomic_write_json, load_model
+from pipeline.ldae.modelio import load_model
 from pipeline.ldae.pictures import grid, labelled, lumitexel_image, pattern_tile
 from pipeline.ldae.plots import line_plot, png_bytes
 from pipeline.ldae.train import train

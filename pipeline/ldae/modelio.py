@@ -14,9 +14,7 @@ sidecar last), so a reader sees the old model or the new one.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +24,7 @@ import numpy as np
 import torch
 
 from pipeline.errors import FileFormatError, LumistageError
+from pipeline.fileio import atomic_write_bytes, atomic_write_json, load_json_object
 from pipeline.ldae.model import LdaeArchitecture, LdaeNet, quantize_uint8
 from pipeline.resources import resource_path
 from pipeline.rig import Rig
@@ -42,25 +41,6 @@ def sha256_file(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; these files are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_json(path: Path, doc: dict[str, Any]) -> None:
-    atomic_write_bytes(path, (json.dumps(doc, indent=1) + "\n").encode("utf-8"))
 
 
 def tensors_to_bytes(tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> bytes:
@@ -147,14 +127,7 @@ def _field(doc: dict[str, Any], path: Path, name: str, kind: type | tuple[type, 
 def read_sidecar(folder: Path) -> dict[str, Any]:
     """The validated model.json of a model folder."""
     path = folder / SIDECAR
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise LumistageError(f"{folder}: not a model folder (no {SIDECAR})") from None
-    except json.JSONDecodeError as exc:
-        raise FileFormatError(path, f"line {exc.lineno} column {exc.colno}", exc.msg) from None
-    if not isinstance(doc, dict):
-        raise FileFormatError(path, "", "expected a JSON object")
+    doc = load_json_object(path, missing=f"{folder}: not a model folder (no {SIDECAR})")
     if doc.get("format") != MODEL_FORMAT:
         raise FileFormatError(path, "format", f"expected {MODEL_FORMAT!r}, got {doc.get('format')!r}")
     version = _field(doc, path, "version", int)

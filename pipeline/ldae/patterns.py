@@ -15,14 +15,14 @@
 from __future__ import annotations
 
 import io
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from pipeline.errors import FileFormatError, LumistageError
-from pipeline.ldae.modelio import LdaeModel, atomic_write_bytes, atomic_write_json
+from pipeline.fileio import atomic_write_bytes, atomic_write_json, read_json
+from pipeline.ldae.modelio import LdaeModel
 from pipeline.rig import Rig
 
 PATTERNS_FORMAT = "lumistage-patterns"
@@ -69,16 +69,8 @@ def read_patterns(folder: str | Path, rig: Rig | None = None) -> tuple[np.ndarra
     """The (#, c) uint8 patterns and the validated sidecar of an exported patterns folder."""
     folder = Path(folder)
     path = folder / "patterns.json"
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise LumistageError(f"{folder}: not a patterns folder (no patterns.json)") from None
-    except json.JSONDecodeError as exc:
-        raise FileFormatError(path, f"line {exc.lineno}", exc.msg) from None
-    if doc.get("format") != PATTERNS_FORMAT:
-        raise FileFormatError(path, "format", f"expected {PATTERNS_FORMAT!r}")
-    if int(doc.get("version", 0)) > PATTERNS_VERSION:
-        raise FileFormatError(path, "version", "newer than this Lumistage reads")
+    doc = read_json(path, PATTERNS_FORMAT, PATTERNS_VERSION,
+                    missing=f"{folder}: not a patterns folder (no patterns.json)")
     try:
         arr = np.load(folder / str(doc.get("file", "patterns.npy")), allow_pickle=False)
     except (OSError, ValueError) as exc:
