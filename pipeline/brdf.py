@@ -46,6 +46,12 @@ def schlick_fresnel(cos_theta: torch.Tensor, f0: float = F0) -> torch.Tensor:
     return f0 + (1.0 - f0) * (1.0 - c) ** 5
 
 
+def dot3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a · b over the last axis of size 3 (component-wise: torch's reduction over a length-3
+    axis is several times slower than three multiply-adds on small batches)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
 def specular_lobe(
     wi: torch.Tensor, wo: torch.Tensor, alpha_x: torch.Tensor, alpha_y: torch.Tensor
 ) -> torch.Tensor:
@@ -53,9 +59,9 @@ def specular_lobe(
     cos_i = wi[..., 2]
     cos_o = wo[..., 2]
     h = wi + wo
-    h = h / torch.clamp(torch.linalg.vector_norm(h, dim=-1, keepdim=True), min=_EPS)
+    h = h * torch.rsqrt(torch.clamp(dot3(h, h), min=_EPS)).unsqueeze(-1)
     d = ggx_distribution(h, alpha_x, alpha_y)
-    f = schlick_fresnel(torch.sum(wi * h, dim=-1))
+    f = schlick_fresnel(dot3(wi, h))
     g = smith_g1(wi, alpha_x, alpha_y) * smith_g1(wo, alpha_x, alpha_y)
     denom = 4.0 * torch.clamp(cos_i, min=_EPS) * torch.clamp(cos_o, min=_EPS)
     spec = d * f * g / denom

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from pipeline.brdf import diffuse_lobe, local_frame, specular_lobe, to_local
+from pipeline.brdf import diffuse_lobe, dot3, local_frame, specular_lobe, to_local
 from pipeline.rig import Rig
 
 # Upper bound on points x LEDs evaluated at once (each costs ~100 bytes of temporaries).
@@ -97,13 +97,13 @@ def shading_geometry(
     """Geometry of Eq. 1 for points (N, 3) with normals and tangents (N, 3)."""
     frame = local_frame(normal, tangent)  # (N, 3, 3)
     d = rig.positions.unsqueeze(0) - position.unsqueeze(1)  # (N, c, 3)
-    r2 = torch.sum(d * d, dim=-1)
+    r2 = dot3(d, d)
     wi_world = d * torch.rsqrt(r2).unsqueeze(-1)
     v = rig.camera_position.unsqueeze(0) - position  # (N, 3)
     wo_world = v / torch.linalg.vector_norm(v, dim=-1, keepdim=True)
     wi = torch.einsum("nij,ncj->nci", frame, wi_world)
     wo = to_local(frame, wo_world).unsqueeze(1)
-    cos_l = -torch.sum(wi_world * rig.normals.unsqueeze(0), dim=-1)
+    cos_l = -dot3(wi_world, rig.normals.unsqueeze(0))
     factor = rig.power.unsqueeze(0) * torch.clamp(wi[..., 2], min=0) * torch.clamp(cos_l, min=0)
     if rig.profile_table is not None:
         factor = factor * _profile(rig, cos_l)
