@@ -52,7 +52,9 @@ def make_camera(_token, spec: str, rig, virtual, binning: int, seed: int = 0):
                                  "'virtual' in step 1, or pick an OpenCV camera")
         load_sample = need_attr("pipeline.acquisition.samples", "load_sample", "The virtual camera")
         camera_cls = need_attr("pipeline.acquisition.virtual_camera", "VirtualCamera", "The virtual camera")
-        sample = load_sample(arg or "glossy-checker")
+        # Texels no finer than the binned camera pixels (about 1.25 mm x binning on the
+        # sample), so every texel of the reconstruction holds a pixel and the maps are dense.
+        sample = load_sample(arg or "glossy-checker", max(8, 96 // max(1, binning)))
         return camera_cls(rig, sample, virtual.controller.led_state, seed=seed, binning=binning)
     if kind == "opencv":
         camera_cls = need_attr("pipeline.acquisition.camera", "OpenCvCamera", "OpenCV cameras")
