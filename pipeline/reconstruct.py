@@ -36,7 +36,7 @@ import torch
 
 from pipeline.errors import CancelledError, FileFormatError, LumistageError
 from pipeline.fileio import atomic_write_json, load_json_object
-from pipeline.svbrdf import SvbrdfMaps, save_maps
+from pipeline.svbrdf import SvbrdfMaps, save_maps, texel_centres
 
 STATE_FORMAT = "lumistage-reconstruct-state"
 STATE_VERSION = 1
@@ -62,12 +62,7 @@ class TexelGrid:
     extent_mm: tuple[float, float, float, float]
 
     def centres(self) -> np.ndarray:
-        h, w = self.shape
-        x0, y0, x1, y1 = self.extent_mm
-        xs = x0 + (np.arange(w) + 0.5) * (x1 - x0) / w
-        ys = y1 - (np.arange(h) + 0.5) * (y1 - y0) / h
-        gx, gy = np.meshgrid(xs, ys)
-        return np.stack([gx, gy, np.zeros_like(gx)], axis=-1)
+        return texel_centres(self.shape, self.extent_mm)
 
 
 def resolve_device(device: str) -> str:

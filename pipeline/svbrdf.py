@@ -34,6 +34,16 @@ MAPS_FORMAT = "lumistage-maps"
 MAPS_VERSION = 1
 
 
+def texel_centres(shape: tuple[int, int], extent_mm: tuple[float, float, float, float]) -> np.ndarray:
+    """(H, W, 3) centres on the sample plane (mm) of a texel grid in the maps' orientation."""
+    h, w = shape
+    x0, y0, x1, y1 = extent_mm
+    xs = x0 + (np.arange(w) + 0.5) * (x1 - x0) / w
+    ys = y1 - (np.arange(h) + 0.5) * (y1 - y0) / h
+    gx, gy = np.meshgrid(xs, ys)
+    return np.stack([gx, gy, np.zeros_like(gx)], axis=-1)
+
+
 @dataclass
 class SvbrdfMaps:
     normal: np.ndarray  # (H, W, 3)
@@ -54,12 +64,7 @@ class SvbrdfMaps:
 
     def positions(self) -> np.ndarray:
         """(H, W, 3) texel centres on the sample plane, mm."""
-        h, w = self.shape
-        x0, y0, x1, y1 = self.extent_mm
-        xs = x0 + (np.arange(w) + 0.5) * (x1 - x0) / w
-        ys = y1 - (np.arange(h) + 0.5) * (y1 - y0) / h
-        gx, gy = np.meshgrid(xs, ys)
-        return np.stack([gx, gy, np.zeros_like(gx)], axis=-1)
+        return texel_centres(self.shape, self.extent_mm)
 
     def flat(self) -> dict[str, np.ndarray]:
         """Per-texel arrays flattened to (H*W, ...), for the renderers and the fitter."""
