@@ -135,6 +135,7 @@ class CapturePanel(Panel):
         self.camera_key = None
         self.worker = None
         self.session = None
+        self._stacked: set[int] = set()  # pattern indices listed in the photograph stack
         self.root_edit = QLineEdit(s.get("sessions_root"))
         self.root_edit.setToolTip("Folder that holds your sessions")
         self.root_button = QPushButton("…")
@@ -364,7 +365,10 @@ class CapturePanel(Panel):
         self._buttons()
 
     def _fill_stack(self, session) -> None:
-        items = [(f"pattern {i + 1}", (lambda i=i: session.image(i))) for i in session.completed()]
+        # One entry per pattern: a resumed or re-verified capture can report an image that
+        # is already listed (the entries load from disk, so the newest file is shown).
+        self._stacked = set(session.completed())
+        items = [(f"pattern {i + 1}", (lambda i=i: session.image(i))) for i in sorted(self._stacked)]
         self.stack.set_items(items)
 
     def resume(self) -> None:
@@ -383,6 +387,7 @@ class CapturePanel(Panel):
             self._session_ready(session)
         else:
             self.stack.clear()
+            self._stacked = set()
         self.progress.begin(session.num_images if session is not None else 1, "capture")
         self.mark(StepState.RUNNING, "capturing")
         self.worker = self.ctx.run("capture", capture_job, session, camera, self.state.client,
@@ -403,8 +408,9 @@ class CapturePanel(Panel):
             self._session_ready(event.session)
             return
         self.progress.report(event.done, event.total, event.message)
-        if event.stage == "image" and event.index is not None:
+        if event.stage == "image" and event.index is not None and event.index not in self._stacked:
             session = self.session
+            self._stacked.add(event.index)
             self.stack.append(f"pattern {event.index + 1}", lambda i=event.index: session.image(i))
 
     def _done(self, folder) -> None:
