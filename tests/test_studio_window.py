@@ -245,7 +245,17 @@ def test_quitting_during_a_capture_waits_for_it_and_frees_the_session(qtbot, tmp
     cap.set_session_folder(folder)
     cap.binning.setValue(8)
     cap.start_button.click()
-    qtbot.waitUntil(lambda: cap.session is not None and len(cap.session.completed()) >= 1, timeout=60_000)
+    qtbot.waitUntil(lambda: cap.worker is not None, timeout=30_000)
+    worker = cap.worker
+
+    def pause_after_first_photograph(event) -> None:
+        # Deterministic on any machine speed: the worker pauses at its next yield, so the
+        # capture is still unfinished when the window quits (a cancel wakes a paused worker).
+        if getattr(event, "stage", "") == "image" and len(cap.session.completed()) >= 1:
+            worker.pause()
+
+    worker.signals.yielded.connect(pause_after_first_photograph)
+    qtbot.waitUntil(lambda: worker.token.paused, timeout=60_000)
     ctrl = w.state.virtual.controller
     w.close()  # cancels and waits for the capture, switches the LEDs off, closes the device
     assert not w.pool.active and w.pool.pool.activeThreadCount() == 0
