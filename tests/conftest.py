@@ -14,7 +14,7 @@ def pytest_configure(config: pytest.Config) -> None:
     # oversubscribe the cores and made some tests ten times slower.
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(1)  # every test process; test files need no fixture of their own
 
 
 @pytest.fixture(autouse=True)

@@ -10,17 +10,6 @@ from pipeline.fit.metrics import parameter_errors, summary
 from pipeline.fit.synthetic import synthetic_set
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: on this shared 2-core machine more threads only contend."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def gt_clean(gt_rig):
     data = synthetic_set(gt_rig, 160, seed=11)

@@ -12,14 +12,6 @@ from pipeline.fit.flags import describe
 from pipeline.lumitexel import RigTensors, render_lumitexels
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _render(rig, normal, tangent, rho_d, rho_s, ax, ay, position=None):
     n = len(rho_d)
     t = lambda v: torch.as_tensor(np.asarray(v, dtype=np.float64))  # noqa: E731

@@ -7,21 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from app.cli.main import main
 from pipeline.errors import FileFormatError
 from pipeline.fit import fit_lumitexels
 from pipeline.fit.io import PARAMS_FORMAT, load_params, save_params
 from pipeline.fit.synthetic import synthetic_set
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

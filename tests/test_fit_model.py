@@ -18,14 +18,6 @@ from pipeline.lumitexel import RigTensors, render_lumitexels
 from pipeline.synthesis import sample_parameters
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _params(rig, n: int, seed: int = 0):
     return sample_parameters(n, rig.sample_region, torch.Generator().manual_seed(seed),
                              dtype=torch.float64)

@@ -27,13 +27,6 @@ TINY = (8, 8, 8, 8, 8, 8, 8, 8, 8, 8)
 
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread: on a shared, loaded CPU, intra-op threads spin and run 20x slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 def tiny_net(num_leds: int = 640, patterns: int = 4, mean: torch.Tensor | None = None) -> LdaeNet:
     return LdaeNet(LdaeArchitecture(num_leds, patterns, TINY), mean)

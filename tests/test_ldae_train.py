@@ -17,13 +17,6 @@ TINY = [16, 16, 16, 16, 16, 16, 32, 32, 32, 32]
 
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread: on a shared, loaded CPU, intra-op threads spin and run 20x slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 def tiny_config(**kw) -> TrainConfig:
     base = dict(rig="mini", num_patterns=4, steps=40, lr=1e-3, lr_final=1e-4, batch_size=20,
@@ -98,12 +91,9 @@ def test_pca_encoder_is_fixed_and_physical(tmp_path, mini_rig):
 @pytest.fixture(scope="module")
 def tiny_models(tmp_path_factory, mini_rig):
     """A tiny learned and a tiny PCA model (20 steps each), shared by the tests below."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("ldae")
     run_all(root / "r", tiny_config(steps=20), rig=mini_rig)
     run_all(root / "p", tiny_config(steps=20, encoder="pca"), rig=mini_rig)
-    torch.set_num_threads(before)
     return root / "r" / "model", root / "p" / "model"
 
 

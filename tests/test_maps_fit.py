@@ -16,14 +16,6 @@ from pipeline.lumitexel import RigTensors, render_lumitexels
 from pipeline.svbrdf import SvbrdfMaps, load_maps, preview_images, save_maps
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _truth(h: int = 6, w: int = 8) -> SvbrdfMaps:
     """Left half: rough, red diffuse; right half: glossy, anisotropic along y, bluish."""
     left = np.arange(w) < w // 2
