@@ -36,6 +36,7 @@ import torch
 
 from pipeline.errors import CancelledError, FileFormatError, LumistageError
 from pipeline.fileio import atomic_write_json, load_json_object
+from pipeline.fit.refine import DEFAULT_NOISE
 from pipeline.svbrdf import SvbrdfMaps, save_maps, texel_centres
 
 STATE_FORMAT = "lumistage-reconstruct-state"
@@ -208,8 +209,11 @@ class _Calibration:
 class _Plan:
     """What a session's reconstruction computes: grid, pixels, rigs, decoder, measurement scale."""
 
-    def __init__(self, session: Any, resolution: int | None, device: str) -> None:
+    def __init__(self, session: Any, resolution: int | None, device: str, refine: bool = True,
+                 noise: float = DEFAULT_NOISE) -> None:
         self.session = session
+        self.refine = refine
+        self.noise = noise
         self.kind = session.kind
         self.grid = texel_grid(session, resolution)
         positions, valid = session.pixel_positions()
@@ -255,6 +259,7 @@ class _Plan:
         h.update(self.calibration.color.tobytes())
         if self.model is not None:
             h.update(self.model.sha256.encode())
+            h.update(f"refine {self.noise!r}".encode() if self.refine else b"decoded-only")
         return h.hexdigest()
 
 
@@ -277,16 +282,35 @@ def _gather_measurements(plan: _Plan, partial: Path, cancel: Callable[[], bool] 
     yield k, meas
 
 
-def _lumitexels(plan: _Plan, meas: np.ndarray, device: str) -> torch.Tensor:
-    """Calibrated measurements of a chunk (n, #, 3) to RGB lumitexels (n, 3, c)."""
+def _calibrated(plan: _Plan, meas: np.ndarray, device: str) -> torch.Tensor:
+    """Photograph values of a chunk (n, #, 3) with the colour calibration applied: (n, 3, #)."""
     m = torch.as_tensor(np.asarray(meas, dtype=np.float32), device=device)
     color = torch.as_tensor(plan.calibration.color, dtype=torch.float32, device=device)
-    m = torch.einsum("ij,nkj->nki", color, m)
-    n, k, _ = m.shape
+    return torch.einsum("ij,nkj->nik", color, m).contiguous()
+
+
+def _lumitexels(plan: _Plan, calibrated: torch.Tensor) -> torch.Tensor:
+    """Calibrated measurements (n, 3, #) to RGB lumitexels (n, 3, c)."""
+    n, _, k = calibrated.shape
     if plan.model is None:
-        return (m * plan.scale).permute(0, 2, 1).contiguous()
-    decoded = plan.model.decode(m.permute(0, 2, 1).reshape(n * 3, k))
+        return calibrated * plan.scale
+    decoded = plan.model.decode(calibrated.reshape(n * 3, k))
     return decoded.reshape(n, 3, -1)
+
+
+def _fit_chunk(plan: _Plan, meas: np.ndarray, positions: np.ndarray, device: str,
+               cancel: Callable[[], bool] | None) -> Any:
+    """Decode (or take the OLAT lumitexels), fit, and refine against the measurements."""
+    from pipeline.fit import fit_lumitexels
+    from pipeline.fit.refine import refine_with_measurements
+
+    calibrated = _calibrated(plan, meas, device)
+    lum = _lumitexels(plan, calibrated)
+    fit = fit_lumitexels(plan.fit_rig, lum, positions, device=device, cancel=cancel)
+    if plan.model is None or not plan.refine:
+        return fit
+    return refine_with_measurements(plan.fit_rig, fit, calibrated, plan.model.patterns_quantized(),
+                                    positions, device=device, noise=plan.noise, cancel=cancel)
 
 
 def reconstruct_steps(
@@ -297,10 +321,16 @@ def reconstruct_steps(
     cancel: Callable[[], bool] | None = None,
     resume: bool = True,
     resolution: int | None = None,
+    refine: bool = True,
+    noise: float = DEFAULT_NOISE,
 ) -> Iterator[ReconstructEvent]:
-    """The reconstruction as a generator of progress events (a studio worker drives it)."""
+    """The reconstruction as a generator of progress events (a studio worker drives it).
+
+    ``refine``: after fitting the decoded lumitexels, refine each fit against the
+    photographs themselves until its residual reaches ``noise`` (pipeline.fit.refine);
+    OLAT sessions are fitted directly either way.
+    """
     from pipeline.acquisition.session import Session
-    from pipeline.fit import fit_lumitexels
 
     t0 = time.perf_counter()
     device = resolve_device(device)
@@ -314,7 +344,9 @@ def reconstruct_steps(
     out = Path(out_folder)
     if out.resolve() == Path(session.folder).resolve():
         raise LumistageError(f"{out}: the maps folder must not be the session folder")
-    plan = _Plan(session, resolution, device)
+    if not 0.0 <= noise < 1.0:
+        raise LumistageError(f"measurement noise must be in [0, 1), got {noise}")
+    plan = _Plan(session, resolution, device, refine, noise)
     partial = out / PARTIAL
     state = {"format": STATE_FORMAT, "version": STATE_VERSION, "fingerprint": plan.fingerprint(),
              "chunk_pixels": int(chunk_pixels), "pixels": int(plan.pixels.size)}
@@ -352,8 +384,7 @@ def reconstruct_steps(
             raise CancelledError("reconstruction cancelled")
         assert meas is not None
         sl = slice(start, min(total, start + chunk_pixels))
-        lum = _lumitexels(plan, meas[sl], device)
-        fit = fit_lumitexels(plan.fit_rig, lum, plan.positions[sl], device=device, cancel=cancel)
+        fit = _fit_chunk(plan, meas[sl], plan.positions[sl], device, cancel)
         arrays = {k: np.asarray(getattr(fit, k)) for k in _FIT_FIELDS}
         _atomic_npz(chunk_file, arrays)
         results[i] = arrays
@@ -402,6 +433,8 @@ def _assemble(plan: _Plan, fits: dict[str, np.ndarray], seconds: float, device: 
             "model": None if plan.model is None else {"path": str(plan.model.path),
                                                       "sha256": plan.model.sha256},
             "calibration": plan.calibration.source,
+            "refinement": ({"in_measurement_space": True, "noise": plan.noise}
+                           if plan.model is not None and plan.refine else None),
             "pixels_fitted": int(plan.pixels.size),
             "texel_to_pixel": "the pixel inside the texel closest to its centre, else the pixel the "
                               "centre projects into (then mask = 0)",
@@ -420,9 +453,12 @@ def reconstruct_session(
     cancel: Callable[[], bool] | None = None,
     resume: bool = True,
     resolution: int | None = None,
+    refine: bool = True,
+    noise: float = DEFAULT_NOISE,
 ) -> Path:
     """Interface G: reconstruct a session into a maps folder and return its path."""
-    steps = reconstruct_steps(session_folder, out_folder, device, chunk_pixels, cancel, resume, resolution)
+    steps = reconstruct_steps(session_folder, out_folder, device, chunk_pixels, cancel, resume, resolution,
+                              refine, noise)
     for event in steps:
         if progress is not None:
             progress(event.done, event.total)

@@ -118,6 +118,31 @@ def test_reconstruct_patterns_session(plain_maps):
     assert maps.metadata["session_kind"] == "patterns" and maps.metadata["model"]["sha256"]
 
 
+def test_refinement_against_the_photographs_beats_the_decoded_fit(patterns_session, plain_maps, tmp_path):
+    from pipeline.acquisition.session import Session
+    from pipeline.reconstruct import _Plan, reconstruct_session
+    from pipeline.svbrdf import load_maps
+
+    refined = load_maps(plain_maps[0])
+    decoded = load_maps(reconstruct_session(patterns_session, tmp_path / "decoded", refine=False))
+    assert refined.metadata["refinement"] == {"in_measurement_space": True, "noise": 0.01}
+    assert decoded.metadata["refinement"] is None
+    gt = _uniform_sample(RESOLUTION)
+    m = refined.mask & decoded.mask
+
+    def errors(maps):
+        ang = np.degrees(np.arccos(np.clip(np.sum(maps.normal * gt.normal, -1), -1, 1)))[m]
+        return np.median(ang), np.median(np.abs(maps.alpha_x - gt.alpha_x)[m])
+
+    (ang_r, ax_r), (ang_d, ax_d) = errors(refined), errors(decoded)
+    assert ang_r < ang_d and ax_r < ax_d
+    # partial results of one setting are never resumed by the other
+    s = Session.open(patterns_session)
+    prints = {_Plan(s, None, "cpu", refine, noise).fingerprint() for refine, noise in
+              ((True, 0.01), (True, 0.02), (False, 0.01))}
+    assert len(prints) == 3
+
+
 def test_reconstruct_olat_session_is_accurate(tmp_path, mini_rig, top_rig):
     from pipeline.reconstruct import reconstruct_session
     from pipeline.svbrdf import load_maps

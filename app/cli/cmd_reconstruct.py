@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 
-DEFAULT_CHUNK_PIXELS = 2048  # pipeline.reconstruct's, repeated so that `--help` does not import torch
+# pipeline.reconstruct's and pipeline.fit.refine's, repeated so that `--help` does not import torch
+DEFAULT_CHUNK_PIXELS = 2048
+DEFAULT_NOISE = 0.01
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -12,7 +14,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "reconstruct", help="decode and fit a session into SVBRDF maps",
         description="Read a capture session (and its calibration), decode every needed pixel's RGB "
         "lumitexel with the session's model (OLAT sessions are fitted directly), fit anisotropic GGX and "
-        "a local frame, and write a maps folder. Work is saved per chunk under MAPS/.partial, so running "
+        "a local frame, refine the fit against the photographs themselves, and write a maps folder. "
+        "Work is saved per chunk under MAPS/.partial, so running "
         "the same command again after an interruption resumes.")
     p.add_argument("session", help="session folder (manifest.json)")
     p.add_argument("--out", required=True, help="maps folder to write")
@@ -21,6 +24,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "about one texel per camera pixel)")
     p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK_PIXELS,
                    help=f"pixels decoded and fitted per chunk (default {DEFAULT_CHUNK_PIXELS})")
+    p.add_argument("--no-refine", dest="refine", action="store_false",
+                   help="fit the decoded lumitexels only (Kang et al. 2018), without the refinement "
+                   "against the photographs")
+    p.add_argument("--noise", type=float, default=DEFAULT_NOISE,
+                   help="relative noise of the measurements, where the refinement stops "
+                   f"(default {DEFAULT_NOISE})")
     p.add_argument("--restart", action="store_true", help="discard saved partial results and start over")
     p.add_argument("--device-torch", dest="torch_device", default="auto",
                    help="torch device: auto (CUDA when present), cpu, cuda")
@@ -32,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.reconstruct import reconstruct_steps
 
     for ev in reconstruct_steps(args.session, args.out, device=torch_device(args.torch_device),
-                                chunk_pixels=args.chunk, resume=not args.restart, resolution=args.resolution):
+                                chunk_pixels=args.chunk, resume=not args.restart, resolution=args.resolution,
+                                refine=args.refine, noise=args.noise):
         print(f"[{ev.stage} {ev.done}/{ev.total}] {ev.message}", flush=True)
     return 0

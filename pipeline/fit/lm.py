@@ -37,6 +37,9 @@ class LmSettings:
     lambda_max: float = 1e8
     max_rotation: float = 0.35  # rad per step
     max_log_alpha_step: float = 1.0
+    # a point whose relative residual ||r|| / ||y|| is at or below this is done: with noisy
+    # data, the discrepancy principle (stop at the noise level, do not fit the noise)
+    good_enough: float = 0.0
 
 
 @dataclass
@@ -62,9 +65,19 @@ def solve_albedo(terms: Terms, y: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     return rd, rs, torch.sum(r * r, dim=-1)
 
 
+def project(terms: Terms, projection: torch.Tensor | None) -> Terms:
+    """The terms seen through linear measurements ``projection`` (k, c): (N, c) -> (N, k)."""
+    if projection is None:
+        return terms
+    pt = projection.t()
+    jac = None if terms.jac is None else torch.matmul(terms.jac, pt)
+    return Terms(terms.md @ pt, terms.ms @ pt, jac)
+
+
 def initial_state(geo: PointGeometry, y: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
-                  alpha_y: torch.Tensor) -> LmState:
-    terms = evaluate(geo, frame, alpha_x, alpha_y)
+                  alpha_y: torch.Tensor, projection: torch.Tensor | None = None) -> LmState:
+    """The state at a given frame and roughness, with optimal albedos; see levenberg_marquardt."""
+    terms = project(evaluate(geo, frame, alpha_x, alpha_y), projection)
     rd, rs, cost = solve_albedo(terms, y)
     n = len(geo)
     return LmState(frame, torch.log(alpha_x), torch.log(alpha_y), rd, rs, cost,
@@ -72,9 +85,10 @@ def initial_state(geo: PointGeometry, y: torch.Tensor, frame: torch.Tensor, alph
                    torch.zeros(n, dtype=torch.bool, device=y.device))
 
 
-def _normal_equations(geo: PointGeometry, y: torch.Tensor, s: LmState
+def _normal_equations(geo: PointGeometry, y: torch.Tensor, s: LmState, projection: torch.Tensor | None
                       ) -> tuple[torch.Tensor, torch.Tensor]:
-    terms = evaluate(geo, s.frame, torch.exp(s.log_ax), torch.exp(s.log_ay), s.rho_d, s.rho_s)
+    terms = project(evaluate(geo, s.frame, torch.exp(s.log_ax), torch.exp(s.log_ay), s.rho_d, s.rho_s),
+                    projection)
     assert terms.jac is not None
     jac = terms.jac  # (n, 7, c)
     r = s.rho_d.unsqueeze(-1) * terms.md + s.rho_s.unsqueeze(-1) * terms.ms - y
@@ -85,8 +99,13 @@ def _normal_equations(geo: PointGeometry, y: torch.Tensor, s: LmState
 
 def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
                         settings: LmSettings = LmSettings(),
-                        cancel: Callable[[], bool] | None = None) -> LmState:
-    """Refine ``state`` for every point; returns the final state (same order)."""
+                        cancel: Callable[[], bool] | None = None,
+                        projection: torch.Tensor | None = None) -> LmState:
+    """Refine ``state`` for every point; returns the final state (same order).
+
+    ``y`` is (N, c), the lumitexels; with ``projection`` (k, c) it is (N, k), measurements
+    ``projection @ lumitexel``, and the fit minimises the residual of those instead.
+    """
     n = len(geo)
     dev, dt = y.device, y.dtype
     lo, hi = math.log(settings.alpha_min), math.log(settings.alpha_max)
@@ -99,7 +118,7 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
     eye = torch.eye(NUM_PARAMS, dtype=dt, device=dev)
     yy = torch.sum(y * y, dim=-1)
     # a point that fits to (about) the float precision is done
-    exact = (10.0 * torch.finfo(dt).eps) ** 2
+    exact = max((10.0 * torch.finfo(dt).eps) ** 2, settings.good_enough ** 2)
     state.converged |= state.cost <= exact * yy
 
     for _ in range(settings.max_iterations):
@@ -119,7 +138,7 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
             jidx = torch.nonzero(nj).squeeze(-1)
             sub = ws.take(jidx)
             jj, gg = _normal_equations(wgeo.select(jidx) if jidx.numel() < work.numel() else wgeo,
-                                       wy[jidx] if jidx.numel() < work.numel() else wy, sub)
+                                       wy[jidx] if jidx.numel() < work.numel() else wy, sub, projection)
             jtj[work[jidx]] = jj
             g[work[jidx]] = gg
             need_jac[work[jidx]] = False
@@ -150,7 +169,7 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
         frame_t = rotate_frames(ws.frame, omega)
         lax_t = torch.clamp(ws.log_ax + step_a[:, 0], lo, hi)
         lay_t = torch.clamp(ws.log_ay + step_a[:, 1], lo, hi)
-        terms = evaluate(wgeo, frame_t, torch.exp(lax_t), torch.exp(lay_t))
+        terms = project(evaluate(wgeo, frame_t, torch.exp(lax_t), torch.exp(lay_t)), projection)
         rd_t, rs_t, cost_t = solve_albedo(terms, wy)
 
         valid = (frame_t[:, 2, 2] >= settings.normal_z_min) & torch.isfinite(cost_t)

@@ -1,0 +1,102 @@
+"""Refinement in measurement space: fit the BRDF to the photographs, starting from the decoded fit.
+
+The decoder turns # measurements into a c-entry lumitexel; its errors (a lobe a little off
+or too wide, a highlight smeared over neighbouring LEDs) go straight into the fit. But the
+encoder is known and linear: a BRDF's measurements are ``B = W m(p)`` exactly (W the
+uint8 patterns as shown, m the renderer's lumitexel). So after fitting the decoded
+lumitexel, the same Levenberg–Marquardt continues from that fit on the residual
+``W m(p) - B`` of the measurements themselves (lm.levenberg_marquardt with a projection),
+and the RGB albedos are solved by NNLS in measurement space. The decoded fit supplies
+what # measurements cannot pin down alone (which of the many lobes with the same
+measurements); the refinement makes the result agree with what the camera saw. LM only
+accepts steps that lower the cost, so a point never ends worse in measurement space than
+its start, and it stops at the measurements' noise level. This goes beyond Kang et al.
+2018, which fits the decoded lumitexel only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from pipeline.fit.fitter import FitResult, _canonical, check_inputs
+from pipeline.fit.flags import FitFlags
+from pipeline.fit.lm import LmSettings, initial_state, levenberg_marquardt, project
+from pipeline.fit.model import evaluate, point_geometry
+from pipeline.fit.nnls import gram, nnls2
+from pipeline.fit.start import frame_from
+from pipeline.lumitexel import RigTensors
+from pipeline.rig import Rig
+
+# Stop at the noise level instead of fitting the noise (the discrepancy principle): with
+# 16 measurements a point that keeps going trades a fit to the noise for spurious lobes.
+# 1 % is the virtual camera's relative shot noise at full scale; docs/reconstruction.md
+# has the sweep behind it.
+DEFAULT_NOISE = 0.01
+_SKIP = int(FitFlags.DARK | FitFlags.FEW_SAMPLES | FitFlags.INVALID_INPUT)
+
+
+def refine_with_measurements(
+    rig: Rig,
+    fit: FitResult,
+    measurements: np.ndarray | torch.Tensor,
+    patterns: torch.Tensor,
+    positions: np.ndarray | torch.Tensor,
+    device: str = "cpu",
+    noise: float = DEFAULT_NOISE,
+    settings: LmSettings | None = None,
+    cancel: Callable[[], bool] | None = None,
+) -> FitResult:
+    """``fit`` (N points) refined against ``measurements`` (N, 3, k) = patterns (k, c) @ lumitexel.
+
+    ``noise``: the relative noise of the measurements; a point stops once its relative
+    grey residual is at or below it (docs/reconstruction.md). Points flagged DARK,
+    FEW_SAMPLES or INVALID_INPUT keep their fit. ``residual`` of the result is the relative
+    RGB residual of the measurements.
+    """
+    if not 0.0 <= noise < 1.0:
+        raise ValueError(f"noise must be in [0, 1), got {noise}")
+    settings = replace(settings or LmSettings(), good_enough=noise)
+    dt = torch.float32
+    b = torch.as_tensor(np.asarray(measurements, dtype=np.float32), device=device)
+    if b.ndim != 3 or b.shape[1] != 3 or b.shape[2] != patterns.shape[0]:
+        raise ValueError(f"measurements: shape {tuple(b.shape)} must be (N, 3, {patterns.shape[0]})")
+    pos = torch.as_tensor(np.asarray(positions, dtype=np.float32), device=device)
+    check_inputs(rig, torch.zeros(len(fit), rig.num_leds), pos)
+    proj = patterns.to(device=device, dtype=dt)
+    idx = np.flatnonzero((fit.flags & _SKIP) == 0)
+    out = fit.take(np.arange(len(fit)))
+    if idx.size == 0:
+        return out
+    sel = torch.as_tensor(idx, device=device)
+    geo = point_geometry(RigTensors.from_rig(rig, device, dt), pos[sel])
+    frame = frame_from(torch.as_tensor(fit.normal[idx], device=device),
+                       torch.as_tensor(fit.tangent[idx], device=device))
+    ax = torch.as_tensor(fit.alpha_x[idx], device=device).clamp(settings.alpha_min, settings.alpha_max)
+    ay = torch.as_tensor(fit.alpha_y[idx], device=device).clamp(settings.alpha_min, settings.alpha_max)
+    rgb = b[sel]
+    grey = rgb.mean(dim=1)
+    with torch.no_grad():
+        state = initial_state(geo, grey, frame, ax, ay, proj)
+        state = levenberg_marquardt(geo, grey, state, settings, cancel, proj)
+        ax, ay = torch.exp(state.log_ax), torch.exp(state.log_ay)
+        terms = project(evaluate(geo, state.frame, ax, ay), proj)
+        a, bb, c, p, q = gram(terms.md, terms.ms, rgb)
+        rho_d, rho_s = nnls2(a, bb, c, p, q)
+        model = rho_d.unsqueeze(-1) * terms.md.unsqueeze(1) + rho_s.unsqueeze(-1) * terms.ms.unsqueeze(1)
+        err = torch.linalg.vector_norm((model - rgb).flatten(1), dim=-1)
+        norm = torch.linalg.vector_norm(rgb.flatten(1), dim=-1)
+        residual = torch.where(norm > 0, err / torch.clamp(norm, min=1e-30), err)
+        normal, tangent, ax, ay = _canonical(state.frame, ax, ay)
+    out.normal[idx] = normal.cpu().numpy()
+    out.tangent[idx] = tangent.cpu().numpy()
+    out.alpha_x[idx] = ax.cpu().numpy()
+    out.alpha_y[idx] = ay.cpu().numpy()
+    out.rho_d[idx] = rho_d.cpu().numpy()
+    out.rho_s[idx] = rho_s.cpu().numpy()
+    out.residual[idx] = residual.cpu().numpy()
+    out.iterations[idx] += state.iterations.cpu().numpy().astype(np.int32)
+    return out

@@ -1,0 +1,96 @@
+"""Refinement of a fit against linear measurements (pipeline.fit.refine) and the projected LM."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.fit import FitFlags, fit_lumitexels
+from pipeline.fit.refine import refine_with_measurements
+from pipeline.fit.synthetic import synthetic_set
+from pipeline.ldae.modelio import load_model
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)))
+
+
+@pytest.fixture(scope="module")
+def problem(mini_rig):
+    """Points of Sec. 5.2, their measurements under mini-16's uint8 patterns, and a perturbed fit."""
+    data = synthetic_set(mini_rig, 96, seed=11)
+    keep = data.visible
+    lum, pos = data.lumitexels[keep], data.positions[keep]
+    truth = {k: v[keep] for k, v in data.truth.items()}
+    patterns = load_model("mini-16", mini_rig).patterns_quantized().cpu()
+    meas = (torch.as_tensor(lum) @ patterns.t()).unsqueeze(1).expand(-1, 3, -1).numpy().copy()
+    exact = fit_lumitexels(mini_rig, lum, pos)
+    # a start as a decoder leaves it: normal tilted by ~3 degrees, roughness 30 % off, albedo off
+    start = exact.take(np.arange(len(exact)))
+    gen = np.random.default_rng(0)
+    start.normal = start.normal + gen.normal(0.0, 0.05, start.normal.shape).astype(np.float32)
+    start.normal[:, 2] = np.abs(start.normal[:, 2])
+    start.normal /= np.linalg.norm(start.normal, axis=-1, keepdims=True)
+    start.tangent -= np.sum(start.tangent * start.normal, axis=-1, keepdims=True) * start.normal
+    start.tangent /= np.linalg.norm(start.tangent, axis=-1, keepdims=True)
+    start.alpha_x = np.minimum(start.alpha_x * 1.3, 0.55)
+    start.alpha_y *= 0.75
+    start.rho_s *= 0.5
+    return truth, meas, pos, patterns, start
+
+
+def _measurement_residual(rig, fit, meas, patterns, pos) -> np.ndarray:
+    from pipeline.lumitexel import RigTensors, render_lumitexels
+
+    t = lambda v: torch.as_tensor(np.asarray(v, dtype=np.float64))  # noqa: E731
+    m = render_lumitexels(RigTensors.from_rig(rig, dtype=torch.float64), t(pos), t(fit.normal),
+                          t(fit.tangent), t(fit.rho_d.mean(axis=1)), t(fit.rho_s.mean(axis=1)),
+                          t(fit.alpha_x), t(fit.alpha_y))
+    b = m @ patterns.double().t()
+    target = t(meas[:, 0])
+    return (torch.linalg.vector_norm(b - target, dim=-1) / torch.linalg.vector_norm(target, dim=-1)).numpy()
+
+
+def test_refinement_recovers_the_fit_from_its_measurements(mini_rig, problem) -> None:
+    truth, meas, pos, patterns, start = problem
+    refined = refine_with_measurements(mini_rig, start, meas, patterns, pos, noise=0.0)
+    before = _measurement_residual(mini_rig, start, meas, patterns, pos)
+    after = _measurement_residual(mini_rig, refined, meas, patterns, pos)
+    assert np.median(before) > 0.03  # the perturbed start is visibly wrong in measurement space
+    assert np.median(after) < 1e-3
+    assert np.all(after <= before * 1.001 + 1e-6)  # LM only accepts improvements
+    err_before = np.median(_angle_deg(start.normal, truth["normal"]))
+    err_after = np.median(_angle_deg(refined.normal, truth["normal"]))
+    assert err_after < 0.5 * err_before
+    assert np.median(np.abs(refined.residual)) < 1e-3  # the reported residual is the measurements'
+    for name, a in refined.arrays().items():
+        assert np.all(np.isfinite(a)), name
+
+
+def test_points_already_at_the_noise_level_do_not_move(mini_rig, problem) -> None:
+    _, meas, pos, patterns, start = problem
+    before = _measurement_residual(mini_rig, start, meas, patterns, pos)
+    noise = float(np.median(before))
+    refined = refine_with_measurements(mini_rig, start, meas, patterns, pos, noise=noise)
+    still = before <= noise * 0.999
+    assert still.sum() >= 10
+    np.testing.assert_allclose(refined.alpha_x[still], start.alpha_x[still], rtol=1e-5)
+    np.testing.assert_allclose(refined.normal[still], start.normal[still], atol=1e-5)
+    after = _measurement_residual(mini_rig, refined, meas, patterns, pos)
+    assert np.all(after[~still] <= before[~still] * 1.001 + 1e-6)
+    assert np.median(after[~still]) < 0.5 * np.median(before[~still])
+
+
+def test_skipped_points_keep_their_fit_and_flags(mini_rig, problem) -> None:
+    _, meas, pos, patterns, start = problem
+    fit = start.take(np.arange(8))
+    fit.flags[:3] |= np.uint32(FitFlags.DARK)
+    refined = refine_with_measurements(mini_rig, fit, meas[:8], patterns, pos[:8], noise=0.0)
+    np.testing.assert_array_equal(refined.flags, fit.flags)
+    np.testing.assert_array_equal(refined.normal[:3], fit.normal[:3])
+    assert not np.array_equal(refined.normal[3:], fit.normal[3:])
+    with pytest.raises(ValueError, match="measurements"):
+        refine_with_measurements(mini_rig, fit, meas[:8, :, :5], patterns, pos[:8])
+    with pytest.raises(ValueError, match="noise"):
+        refine_with_measurements(mini_rig, fit, meas[:8], patterns, pos[:8], noise=1.5)
