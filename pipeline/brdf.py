@@ -23,16 +23,16 @@ _EPS = 1e-12
 def ggx_distribution(h: torch.Tensor, alpha_x: torch.Tensor, alpha_y: torch.Tensor) -> torch.Tensor:
     """D(h) for a local half vector h (..., 3); zero below the surface."""
     hx, hy, hz = h.unbind(-1)
-    s = (hx / alpha_x) ** 2 + (hy / alpha_y) ** 2 + hz**2
-    d = 1.0 / (math.pi * alpha_x * alpha_y * s**2 + _EPS)
-    return torch.where(hz > 0, d, torch.zeros_like(d))
+    s = hx * hx / (alpha_x * alpha_x) + hy * hy / (alpha_y * alpha_y) + hz * hz
+    d = 1.0 / (math.pi * alpha_x * alpha_y * (s * s) + _EPS)
+    return d * (hz > 0)
 
 
 def smith_lambda(w: torch.Tensor, alpha_x: torch.Tensor, alpha_y: torch.Tensor) -> torch.Tensor:
     """Anisotropic Smith Λ(w) = (-1 + sqrt(1 + (αx² wx² + αy² wy²) / wz²)) / 2."""
     wx, wy, wz = w.unbind(-1)
-    wz2 = torch.clamp(wz**2, min=_EPS)
-    a2 = ((alpha_x * wx) ** 2 + (alpha_y * wy) ** 2) / wz2
+    wz2 = torch.clamp(wz * wz, min=_EPS)
+    a2 = (alpha_x * alpha_x * (wx * wx) + alpha_y * alpha_y * (wy * wy)) / wz2
     # sqrt(1 + a2) - 1 written as a2 / (sqrt(1 + a2) + 1): no cancellation near normal incidence
     return 0.5 * a2 / (torch.sqrt(1.0 + a2) + 1.0)
 
@@ -42,8 +42,9 @@ def smith_g1(w: torch.Tensor, alpha_x: torch.Tensor, alpha_y: torch.Tensor) -> t
 
 
 def schlick_fresnel(cos_theta: torch.Tensor, f0: float = F0) -> torch.Tensor:
-    c = torch.clamp(cos_theta, 0.0, 1.0)
-    return f0 + (1.0 - f0) * (1.0 - c) ** 5
+    c1 = 1.0 - torch.clamp(cos_theta, 0.0, 1.0)
+    c2 = c1 * c1
+    return f0 + (1.0 - f0) * (c1 * c2 * c2)
 
 
 def dot3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -65,8 +66,7 @@ def specular_lobe(
     g = smith_g1(wi, alpha_x, alpha_y) * smith_g1(wo, alpha_x, alpha_y)
     denom = 4.0 * torch.clamp(cos_i, min=_EPS) * torch.clamp(cos_o, min=_EPS)
     spec = d * f * g / denom
-    visible = (cos_i > 0) & (cos_o > 0)
-    return torch.where(visible, spec, torch.zeros_like(spec))
+    return spec * ((cos_i > 0) & (cos_o > 0))
 
 
 def diffuse_lobe(wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:

@@ -96,12 +96,14 @@ def shading_geometry(
 ) -> ShadingGeometry:
     """Geometry of Eq. 1 for points (N, 3) with normals and tangents (N, 3)."""
     frame = local_frame(normal, tangent)  # (N, 3, 3)
-    d = rig.positions.unsqueeze(0) - position.unsqueeze(1)  # (N, c, 3)
+    # (N, c, 3) arrays are views of (N, 3, c) memory: each component is then a contiguous
+    # (N, c) block, which is what the elementwise BRDF arithmetic runs fastest on
+    d = (rig.positions.t().unsqueeze(0) - position.unsqueeze(-1)).transpose(1, 2)  # (N, c, 3)
     r2 = dot3(d, d)
     wi_world = d * torch.rsqrt(r2).unsqueeze(-1)
     v = rig.camera_position.unsqueeze(0) - position  # (N, 3)
     wo_world = v / torch.linalg.vector_norm(v, dim=-1, keepdim=True)
-    wi = torch.einsum("nij,ncj->nci", frame, wi_world)
+    wi = torch.bmm(frame, wi_world.transpose(1, 2)).transpose(1, 2)
     wo = to_local(frame, wo_world).unsqueeze(1)
     cos_l = -dot3(wi_world, rig.normals.unsqueeze(0))
     factor = rig.power.unsqueeze(0) * torch.clamp(wi[..., 2], min=0) * torch.clamp(cos_l, min=0)
