@@ -94,3 +94,11 @@ def test_skipped_points_keep_their_fit_and_flags(mini_rig, problem) -> None:
         refine_with_measurements(mini_rig, fit, meas[:8, :, :5], patterns, pos[:8])
     with pytest.raises(ValueError, match="noise"):
         refine_with_measurements(mini_rig, fit, meas[:8], patterns, pos[:8], noise=1.5)
+
+
+def test_noise_sweep_refuses_a_folder_that_is_not_a_finished_demo(tmp_path) -> None:
+    from pipeline.errors import LumistageError
+    from pipeline.refine_sweep import sweep
+
+    with pytest.raises(LumistageError, match="not a finished demo folder"):
+        sweep([tmp_path], [0.01], tmp_path / "out")

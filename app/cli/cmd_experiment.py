@@ -25,6 +25,30 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--device-torch", dest="torch_device", default="auto", help="torch device")
     p.set_defaults(func=run)
+    r = sub.add_parser("refine-noise", help="sweep the refinement's stop level over finished demo runs",
+                       description="Reconstruct the sessions of finished `lumistage demo` folders again "
+                       "without refinement and with each --noise level, and print mean PSNR / SSIM of "
+                       "the demo's novel renders (docs/reconstruction.md).")
+    r.add_argument("demo_dirs", nargs="+", help="demo output folders")
+    r.add_argument("--noise", default="0,0.005,0.01,0.015,0.02", help="comma-separated noise levels")
+    r.add_argument("--out", required=True, help="folder for the maps of every setting")
+    r.add_argument("--json", action="store_true", help="print the table as JSON")
+    r.set_defaults(func=run_refine_noise)
+
+
+def run_refine_noise(args: argparse.Namespace) -> int:
+    from app.cli.common import print_json
+    from pipeline.errors import LumistageError
+    from pipeline.refine_sweep import sweep
+
+    try:
+        noises = [float(v) for v in args.noise.split(",")]
+    except ValueError:
+        raise LumistageError(f"--noise: expected comma-separated numbers, got {args.noise!r}") from None
+    table = sweep(args.demo_dirs, noises, args.out, log=lambda s: print(s, flush=True))
+    if args.json:
+        print_json(table)
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
