@@ -233,7 +233,7 @@ class _Plan:
             if not info.get("path"):
                 raise FileFormatError(session.folder / "manifest.json", "model.path",
                                       "is missing: the session does not say which model made its patterns")
-            self.model = load_model(info["path"], capture_rig).to(device)
+            self.model = load_model(session.locate("model"), capture_rig).to(device)
             if info.get("sha256") and info["sha256"] != self.model.sha256:
                 raise LumistageError(f"{session.folder}: the session was captured with another version of "
                                      "model "

@@ -263,3 +263,26 @@ def test_bench_decode_figures_are_consistent():
     assert r["batch"] == 256 and r["decode_lumitexels_per_s"] > 0 and r["bare_decoder_lumitexels_per_s"] > 0
     assert r["glue_fraction"] == pytest.approx(
         1 - r["decode_lumitexels_per_s"] / r["bare_decoder_lumitexels_per_s"], abs=1e-9)
+
+
+def test_a_session_moved_with_its_model_still_reconstructs(patterns_session, tmp_path):
+    import shutil
+
+    from pipeline.acquisition.session import Session
+    from pipeline.reconstruct import _Plan
+
+    moved = tmp_path / "moved"
+    shutil.copytree(patterns_session.parent, moved)
+    manifest = moved / "session" / "manifest.json"
+    doc = json.loads(manifest.read_text())
+    assert doc["model"]["path_from_session"] == "../model"
+    doc["model"]["path"] = str(tmp_path / "gone" / "model")  # the original place no longer exists
+    manifest.write_text(json.dumps(doc))
+    s = Session.open(moved / "session")
+    assert s.locate("model") == moved / "session" / ".." / "model"
+    plan = _Plan(s, None, "cpu")  # loads the model, checks its hash and patterns
+    assert plan.model is not None and plan.model.sha256 == doc["model"]["sha256"]
+    doc["model"]["path_from_session"] = "../nowhere"
+    manifest.write_text(json.dumps(doc))
+    with pytest.raises(LumistageError, match="model is not at"):
+        Session.open(moved / "session").locate("model")

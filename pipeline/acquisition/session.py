@@ -94,6 +94,17 @@ class ImageRecord:
     dark_pixels: int
 
 
+def _with_relative_path(info: dict[str, Any] | None, folder: Path) -> dict[str, Any] | None:
+    """``info`` plus ``path_from_session``: its path relative to the session folder."""
+    if not info or not info.get("path"):
+        return info
+    try:
+        rel = os.path.relpath(Path(info["path"]).resolve(), folder.resolve())
+    except ValueError:  # another drive (Windows): no relative path exists
+        return dict(info)
+    return {**info, "path_from_session": rel}
+
+
 class Session:
     """A session folder with its validated manifest; the writer methods keep it consistent."""
 
@@ -122,7 +133,8 @@ class Session:
             "format": SESSION_FORMAT, "version": SESSION_VERSION, "kind": kind,
             "created_utc": utc_now(), "updated_utc": utc_now(), "complete": False,
             "rig": {"name": rig.name, "hash": rig.hash, "num_leds": rig.num_leds, "file": "rig.json"},
-            "model": model, "camera": camera, "camera_model": camera_model.to_json(),
+            "model": _with_relative_path(model, folder), "camera": camera,
+            "camera_model": camera_model.to_json(),
             "units": "lumitexel units: pixel under pattern k = sum_l (P_kl / 255) m_l, "
                      "before colour calibration",
             "exposure": None, "calibration": None, "ground_truth": None, "images": [],
@@ -149,7 +161,8 @@ class Session:
             doc["ground_truth"] = "ground_truth"
         if calibration is not None:
             cal = Path(calibration)
-            doc["calibration"] = {"path": str(cal.resolve()), "sha256": sha256_file(cal)}
+            doc["calibration"] = _with_relative_path({"path": str(cal.resolve()), "sha256": sha256_file(cal)},
+                                                     folder)
         atomic_write_json(folder / MANIFEST, doc)
         return cls.open(folder)
 
@@ -291,7 +304,26 @@ class Session:
             return None
         from pipeline.calibration.model import Calibration
 
-        return Calibration.load(info["path"])
+        return Calibration.load(self.locate("calibration"))
+
+    def locate(self, key: str) -> Path:
+        """Where the file or folder the manifest's ``key`` entry names is now (model, calibration).
+
+        The recorded absolute path first, then the same place relative to the session folder,
+        so a session copied or moved together with its model or calibration still opens.
+        The caller checks the SHA-256 the manifest recorded.
+        """
+        info = self.manifest.get(key) or {}
+        if not info.get("path"):
+            raise FileFormatError(self.folder / MANIFEST, f"{key}.path", "is missing")
+        tried = [Path(info["path"])]
+        if info.get("path_from_session"):
+            tried.append(self.folder / info["path_from_session"])
+        for path in tried:
+            if path.exists():
+                return path
+        raise LumistageError(f"{self.folder}: the session's {key} is not at "
+                             + " nor at ".join(str(p) for p in tried))
 
     # ------------------------------------------------------------------ writing
 
