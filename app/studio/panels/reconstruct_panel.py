@@ -9,7 +9,15 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from PySide6.QtWidgets import QComboBox, QHBoxLayout, QLabel, QLineEdit, QPushButton
+from PySide6.QtWidgets import (
+    QCheckBox,
+    QComboBox,
+    QDoubleSpinBox,
+    QHBoxLayout,
+    QLabel,
+    QLineEdit,
+    QPushButton,
+)
 
 from app.studio.panels.base import Panel, ProgressWithEta
 from app.studio.parts import need_attr
@@ -30,7 +38,7 @@ def progress_numbers(value) -> tuple[int, int, str] | None:
     return None
 
 
-def reconstruct_job(token, session: Path, out: Path, device: str):
+def reconstruct_job(token, session: Path, out: Path, device: str, refine: bool = True, noise: float = 0.01):
     """Worker job: the pipeline's reconstruction generator (each event a progress report and a
     cancel point), or its callback form when only that exists."""
     from app.studio.parts import has_part
@@ -39,11 +47,13 @@ def reconstruct_job(token, session: Path, out: Path, device: str):
     import pipeline.reconstruct as rec
 
     if has_part("pipeline.reconstruct") and hasattr(rec, "reconstruct_steps"):
-        yield from rec.reconstruct_steps(session, out, device, cancel=token.cancelled, resume=True)
+        yield from rec.reconstruct_steps(session, out, device, cancel=token.cancelled, resume=True,
+                                         refine=refine, noise=noise)
         folder = out
     else:
         folder = Path(rec.reconstruct_session(session, out, device=device, progress=token.progress,
-                                              cancel=token.cancelled, resume=True))
+                                              cancel=token.cancelled, resume=True, refine=refine,
+                                              noise=noise))
     from pipeline.svbrdf import load_maps
 
     return folder, load_maps(folder)
@@ -66,6 +76,19 @@ class ReconstructPanel(Panel):
         self.device.addItem("auto (CUDA when present)", "auto")
         self.device.addItem("CPU", "cpu")
         self.device.setToolTip("Where decode and fit run")
+        self.refine = QCheckBox("refine against the photographs")
+        self.refine.setChecked(True)
+        self.refine.setToolTip("After fitting the decoded lumitexels, fit each pixel again to its own "
+                               "measurements until the residual reaches the noise level "
+                               "(docs/reconstruction.md). Off: the paper's method alone.")
+        self.noise = QDoubleSpinBox()
+        self.noise.setRange(0.0, 20.0)
+        self.noise.setDecimals(2)
+        self.noise.setSingleStep(0.25)
+        self.noise.setValue(1.0)
+        self.noise.setSuffix(" % noise")
+        self.noise.setToolTip("Relative noise of the photographs; the refinement stops there")
+        self.refine.toggled.connect(self.noise.setEnabled)
         self.start_button = QPushButton("Reconstruct")
         self.start_button.setToolTip("Decode and fit every pixel of the session")
         self.cancel_button = QPushButton("Cancel")
@@ -76,6 +99,8 @@ class ReconstructPanel(Panel):
         r.addWidget(QLabel("maps folder"))
         r.addWidget(self.out_edit, 1)
         r.addWidget(self.device)
+        r.addWidget(self.refine)
+        r.addWidget(self.noise)
         r.addWidget(self.start_button)
         r.addWidget(self.cancel_button)
         self.body.addWidget(self.session_label)
@@ -128,8 +153,9 @@ class ReconstructPanel(Panel):
         self.start_button.setEnabled(False)
         self.cancel_button.setEnabled(True)
         self.mark(StepState.RUNNING, "decoding and fitting")
-        log.info("reconstructing %s into %s on %s", folder, out, device)
-        self.worker = self.ctx.run("reconstruct", reconstruct_job, folder, out, device,
+        refine, noise = self.refine.isChecked(), self.noise.value() / 100.0
+        log.info("reconstructing %s into %s on %s (refine %s, noise %g)", folder, out, device, refine, noise)
+        self.worker = self.ctx.run("reconstruct", reconstruct_job, folder, out, device, refine, noise,
                                    on_yield=self._progress, on_return=self._done,
                                    on_cancel=lambda: self._stopped("cancelled — Reconstruct continues"),
                                    on_error=lambda _e: self._stopped("failed — see the message above"),
