@@ -148,3 +148,12 @@ def test_cuda_matches_cpu(gt_rig) -> None:
     assert np.median(e["normal_deg"][vis]) < 1e-3
     assert np.median(e["rho_d_abs"][vis]) < 1e-4
     np.testing.assert_array_equal(cpu.flags & FitFlags.DARK, gpu.flags & FitFlags.DARK)
+
+
+def test_allocator_thresholds_apply_on_linux() -> None:
+    import subprocess
+    import sys
+
+    code = ("from pipeline.allocator import keep_freed_memory; import sys; "
+            "sys.exit(0 if keep_freed_memory() == sys.platform.startswith('linux') else 1)")
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

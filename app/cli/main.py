@@ -39,6 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 2
+    from pipeline.allocator import keep_freed_memory
+
+    keep_freed_memory()
     try:
         code = args.func(args)
     except LumistageError as exc:
