@@ -11,18 +11,20 @@ into chunks so a 10,240-LED rig never needs more than a bounded amount of memory
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from pipeline.brdf import diffuse_lobe, dot3, local_frame, specular_lobe, to_local
+from pipeline.brdf import F0, dot3, local_frame, to_local
 from pipeline.rig import Rig
 
 # Upper bound on points x LEDs evaluated at once (each costs ~100 bytes of temporaries).
 DEFAULT_CHUNK_ELEMENTS = 1 << 22
 _PROFILE_SAMPLES = 257
+_EPS = 1e-12
 
 
 @dataclass(frozen=True)
@@ -125,12 +127,52 @@ def lumitexel_terms(
     alpha_x: torch.Tensor,
     alpha_y: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(diffuse, specular) lumitexels per unit ρd and ρs, each (N, c): m = ρd·Md + ρs·Ms."""
-    g = shading_geometry(rig, position, normal, tangent)
+    """(diffuse, specular) lumitexels per unit ρd and ρs, each (N, c): m = ρd·Md + ρs·Ms.
+
+    The same Eq. 1 as ``shading_geometry`` with ``pipeline.brdf``'s lobes (the tests check
+    it against a per-LED float64 reference), arranged for speed, since this is the
+    training stream's inner loop: components are contiguous (N, c) blocks, the cos θi of
+    Eq. 1 cancels the BRDF's 1 / cos θi, the half vector is never normalised (with unit
+    ωi, ωo: |ωi + ωo|² = 2 (1 + ωi·ωo) and ωi·h = sqrt((1 + ωi·ωo) / 2)), and masks are
+    folded into factors that are zero anyway (where cos θi <= 0 the LED factor times
+    max(0, cos θi) vanishes; ωi·n > 0 and ωo·n > 0 imply h·n > 0).
+    """
+    frame = local_frame(normal, tangent)  # (N, 3, 3) rows t, b, n
+    d = rig.positions.t().unsqueeze(0) - position.unsqueeze(-1)  # (N, 3, c)
+    dx, dy, dz = d.unbind(1)
+    r2 = dx * dx + dy * dy + dz * dz
+    inv_r = torch.rsqrt(r2)
+    nl = rig.normals
+    cos_l = -(dx * nl[:, 0] + dy * nl[:, 1] + dz * nl[:, 2]) * inv_r
+    led = rig.power * torch.clamp(cos_l, min=0) / r2  # E Ψ max(0, cos θl) / r², Ψ below
+    if rig.profile_table is not None:
+        led = led * _profile(rig, cos_l)
+    wl = torch.bmm(frame, d) * inv_r.unsqueeze(1)  # local ωi, (N, 3, c)
+    wx, wy, wz = wl.unbind(1)
+    v = rig.camera_position.unsqueeze(0) - position
+    wo = to_local(frame, v / torch.linalg.vector_norm(v, dim=-1, keepdim=True))  # (N, 3)
+    ox, oy, oz = (wo[:, k:k + 1] for k in range(3))  # (N, 1) columns
+    seen = (oz > 0).to(d.dtype)
+    led_lit = led * (wz > 0).to(d.dtype)
+    diffuse = led * torch.clamp(wz, min=0) * (seen / math.pi)
+
     ax = _as_column(alpha_x, position)
     ay = _as_column(alpha_y, position)
-    diffuse = g.irradiance * diffuse_lobe(g.wi, g.wo)
-    specular = g.irradiance * specular_lobe(g.wi, g.wo, ax, ay)
+    ax2, ay2 = ax * ax, ay * ay
+    cio = wx * ox + wy * oy + wz * oz  # ωi·ωo
+    hx, hy, hz = wx + ox, wy + oy, wz + oz  # unnormalised half vector, |h|² = 2 (1 + ωi·ωo)
+    # ωi = -ωo (an LED straight behind the point) would divide 0 by 0; it is unlit anyway
+    s = (hx * hx / ax2 + hy * hy / ay2 + hz * hz) / torch.clamp(2.0 * (1.0 + cio), min=_EPS)
+    inv_s = 1.0 / torch.clamp(s, min=1e-6)  # D = 1 / (π αx αy s²); s >= 1 whenever α <= 1
+    c1 = 1.0 - torch.sqrt(torch.clamp(0.5 * (1.0 + cio), 0.0, 1.0))  # 1 - ωi·h
+    c2 = c1 * c1
+    fresnel = F0 + (1.0 - F0) * (c1 * c2 * c2)
+    a2i = (ax2 * (wx * wx) + ay2 * (wy * wy)) / torch.clamp(wz * wz, min=_EPS)
+    g1i = 2.0 / (1.0 + torch.sqrt(1.0 + a2i))
+    a2o = (ax2 * (ox * ox) + ay2 * (oy * oy)) / torch.clamp(oz * oz, min=_EPS)
+    g1o = 2.0 / (1.0 + torch.sqrt(1.0 + a2o))
+    per_point = seen * g1o / (4.0 * math.pi * ax * ay * torch.clamp(oz, min=_EPS))  # (N, 1)
+    specular = led_lit * (inv_s * inv_s) * fresnel * g1i * per_point
     return diffuse, specular
 
 
