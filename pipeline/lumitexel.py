@@ -161,7 +161,8 @@ def lumitexel_terms(
     ax2, ay2 = ax * ax, ay * ay
     cio = wx * ox + wy * oy + wz * oz  # ωi·ωo
     hx, hy, hz = wx + ox, wy + oy, wz + oz  # unnormalised half vector, |h|² = 2 (1 + ωi·ωo)
-    # ωi = -ωo (an LED straight behind the point) would divide 0 by 0; it is unlit anyway
+    # rigs keep LEDs and camera above the sample plane, so ωi·ωo > -1; the clamps only
+    # keep the arithmetic finite for any input
     s = (hx * hx / ax2 + hy * hy / ay2 + hz * hz) / torch.clamp(2.0 * (1.0 + cio), min=_EPS)
     inv_s = 1.0 / torch.clamp(s, min=1e-6)  # D = 1 / (π αx αy s²); s >= 1 whenever α <= 1
     c1 = 1.0 - torch.sqrt(torch.clamp(0.5 * (1.0 + cio), 0.0, 1.0))  # 1 - ωi·h
