@@ -157,3 +157,25 @@ def test_allocator_thresholds_apply_on_linux() -> None:
     code = ("from pipeline.allocator import keep_freed_memory; import sys; "
             "sys.exit(0 if keep_freed_memory() == sys.platform.startswith('linux') else 1)")
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+def test_large_rigs_fit_coarse_to_fine_with_the_same_result(gt_rig, mini_rig, monkeypatch) -> None:
+    import pipeline.fit.fitter as fitter
+    from pipeline.fit.synthetic import synthetic_set
+
+    sub = fitter.coarse_leds(gt_rig)
+    assert fitter.coarse_leds(mini_rig) is None  # small rigs: all LEDs from the start
+    assert sub is not None and len(sub) == gt_rig.num_leds // 4 and len(np.unique(sub)) == len(sub)
+    # every other row and column: the coarse LEDs of the top board sit on a 2-pitch grid
+    top = gt_rig.boards[0]
+    pos = gt_rig.positions[sub[sub < top.num_leds]]
+    gaps = np.linalg.norm(np.diff(pos, axis=0), axis=-1)
+    assert np.isclose(gaps.min(), 2 * min(top.pitch))
+    data = synthetic_set(gt_rig, 60, seed=5)
+    keep = data.visible
+    coarse = fit_lumitexels(gt_rig, data.lumitexels[keep], data.positions[keep])
+    monkeypatch.setattr(fitter, "coarse_leds", lambda rig: None)
+    full = fit_lumitexels(gt_rig, data.lumitexels[keep], data.positions[keep])
+    ang = np.degrees(np.arccos(np.clip(np.sum(coarse.normal * full.normal, -1), -1, 1)))
+    assert np.median(ang) < 1e-3 and np.median(np.abs(coarse.alpha_x / full.alpha_x - 1)) < 1e-3
+    assert np.median(coarse.residual) < 1e-5 and np.median(full.residual) < 1e-5

@@ -19,8 +19,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise", type=float, default=0.0, help="multiplicative noise sigma, e.g. 0.01")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
-    p.add_argument("--rounds", type=int, default=6,
-                   help="interleave the two fitters in this many rounds (fair under varying load)")
+    p.add_argument("--rounds", type=int, default=3,
+                   help="interleave the two fitters in this many rounds (fair under varying load); "
+                   "the batched fitter fits all points every round")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32",
                    help="precision of the batched fitter (default float32)")
     p.add_argument("--device-torch", dest="torch_device", default="cpu", help="cpu, cuda, auto")
@@ -34,10 +35,10 @@ def _scipy_fit(rig: Any, lumitexels: Any, positions: Any) -> tuple[dict[str, Any
     import numpy as np
     import torch
 
+    from pipeline.fit.fitter import first_start
     from pipeline.fit.lm import LmSettings
     from pipeline.fit.model import point_geometry
     from pipeline.fit.reference import PointProblem, as_fit, fit_point, start_vector
-    from pipeline.fit.start import best_start
     from pipeline.lumitexel import RigTensors
 
     settings = LmSettings()
@@ -45,7 +46,7 @@ def _scipy_fit(rig: Any, lumitexels: Any, positions: Any) -> tuple[dict[str, Any
     y = torch.as_tensor(lumitexels)
     with torch.no_grad():
         geo = point_geometry(rt, torch.as_tensor(positions))
-        s0 = best_start(geo, y, settings)  # the batched fitter's start (not timed)
+        s0 = first_start(rig, geo, y, settings)  # the batched fitter's start (not timed)
     geo64 = [a.double().numpy() for a in (geo.wi, geo.h, geo.wo, geo.led_factor, geo.fresnel)]
     y64 = y.double().numpy()
     frames = s0.frame.double().numpy()
@@ -83,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
 
     from app.cli.common import print_json, torch_device
     from pipeline.errors import LumistageError
-    from pipeline.fit import FitResult, fit_lumitexels
+    from pipeline.fit import fit_lumitexels
     from pipeline.fit.synthetic import synthetic_set
     from pipeline.rig import load_rig
 
@@ -104,18 +105,18 @@ def run(args: argparse.Namespace) -> int:
     dtype = getattr(torch, args.dtype)
     fit_lumitexels(rig, lum[:16], pos[:16], device=device, dtype=dtype)  # warm up
     # Interleave the two fitters in rounds so that a change of machine load (this is a
-    # shared machine) affects both timings alike.
+    # shared machine) affects both timings alike. Every round the batched fitter fits all
+    # points (its batch size matters, as it does in reconstruction), scipy its share.
     rounds = max(1, min(args.rounds, k)) if k > 0 else 1
-    b_cuts = np.linspace(0, n, rounds + 1).astype(int)
     s_cuts = np.linspace(0, k, rounds + 1).astype(int)
-    parts, t_batched, t_scipy = [], 0.0, 0.0
+    t_batched, t_scipy = 0.0, 0.0
+    result = None
     scipy_parts: list[tuple[dict[str, Any], Any]] = []
     for r in range(rounds):
-        b = slice(b_cuts[r], b_cuts[r + 1])
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         t0 = time.perf_counter()
-        parts.append(fit_lumitexels(rig, lum[b], pos[b], device=device, dtype=dtype))
+        result = fit_lumitexels(rig, lum, pos, device=device, dtype=dtype)
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         t_batched += time.perf_counter() - t0
@@ -124,9 +125,9 @@ def run(args: argparse.Namespace) -> int:
             fit_s, dt_s, res_s = _scipy_fit(rig, lum[sl], pos[sl])
             t_scipy += dt_s
             scipy_parts.append((fit_s, res_s))
-    result = FitResult.concatenate(parts)
+    assert result is not None
     batched_all = _errors(truth, result.arrays(), result.residual)
-    bps = n / t_batched
+    bps = n * rounds / t_batched
     report: dict[str, Any] = {
         "rig": rig.name, "num_leds": rig.num_leds, "device": device, "dtype": args.dtype,
         "threads": torch.get_num_threads(), "noise": args.noise, "seed": args.seed,

@@ -17,7 +17,7 @@ import torch
 
 from pipeline.errors import CancelledError, LumistageError
 from pipeline.fit.flags import FitFlags
-from pipeline.fit.lm import LmSettings, LmState, levenberg_marquardt
+from pipeline.fit.lm import LmSettings, LmState, initial_state, levenberg_marquardt
 from pipeline.fit.model import PointGeometry, Terms, evaluate, point_geometry
 from pipeline.fit.nnls import gram, nnls2
 from pipeline.fit.start import frame_from, ranked_starts
@@ -31,6 +31,21 @@ NO_SPECULAR_SHARE = 1e-3
 GRAZING_COS = 0.1
 RETRY_RESIDUAL = 0.02  # relative grey residual above which other starts are tried ...
 RETRY_FACTOR = 3.0  # ... when it is also this many times the chunk's median
+# rigs with at least this many LEDs are fitted coarse to fine: starts and LM first on every
+# other row and column of each board (a quarter of the LEDs), then LM on all of them
+COARSE_MIN_LEDS = 2048
+
+
+def coarse_leds(rig: Rig) -> np.ndarray | None:
+    """Indices of every other row and column of every board, or None for small rigs."""
+    if rig.num_leds < COARSE_MIN_LEDS:
+        return None
+    parts, start = [], 0
+    for board in rig.boards:
+        rows, cols = board.grid()
+        parts.append(start + np.flatnonzero((rows % 2 == 0) & (cols % 2 == 0)))
+        start += board.num_leds
+    return np.concatenate(parts)
 
 
 @dataclass
@@ -118,7 +133,8 @@ def _canonical(frame: torch.Tensor, ax: torch.Tensor, ay: torch.Tensor
 
 
 def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings: LmSettings,
-               saturation: float | None, cancel: Callable[[], bool] | None) -> FitResult:
+               saturation: float | None, cancel: Callable[[], bool] | None,
+               coarse: torch.Tensor | None = None) -> FitResult:
     n_pts, dt, dev = rgb.shape[0], rgb.dtype, rgb.device
     weight, saturated, invalid = _entry_weights(rgb, saturation)
     rgb = torch.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0) * weight.unsqueeze(1)
@@ -145,7 +161,7 @@ def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings
     if fit_idx.numel():
         sub_geo = geo.select(fit_idx) if fit_idx.numel() < n_pts else geo
         sub_y = grey[fit_idx]
-        state = _fit_grey(sub_geo, sub_y, settings, cancel)
+        state = _fit_grey(sub_geo, sub_y, settings, cancel, coarse)
         frame[fit_idx] = state.frame
         ax[fit_idx] = torch.exp(state.log_ax)
         ay[fit_idx] = torch.exp(state.log_ay)
@@ -176,23 +192,70 @@ def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings
 
 
 def _fit_grey(geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
-              cancel: Callable[[], bool] | None) -> LmState:
-    """LM from the best start; points left with a poor fit retry from their other starts."""
-    starts = ranked_starts(geo, y, settings)
-    state = levenberg_marquardt(geo, y, starts[0], settings, cancel)
+              cancel: Callable[[], bool] | None, coarse: torch.Tensor | None = None) -> LmState:
+    """LM from the best start; points left with a poor fit retry from their other starts.
+
+    With ``coarse`` (LED indices), starts and LM run first on those LEDs only, and LM on
+    all LEDs continues from the coarse result: most iterations then cost a quarter. The
+    retries go the same way.
+    """
+    if coarse is None:
+        starts = ranked_starts(geo, y, settings)
+        state = levenberg_marquardt(geo, y, starts[0], settings, cancel)
+        return _retry_poor(geo, y, state, starts[1:], settings, cancel, None)
+    cstarts = ranked_starts(geo.leds(coarse), y[:, coarse], settings)
+    state = _coarse_to_fine(geo, y, cstarts[0], settings, cancel, coarse)
+    return _retry_poor(geo, y, state, cstarts[1:], settings, cancel, coarse)
+
+
+def first_start(rig: Rig, geo: PointGeometry, y: torch.Tensor, settings: LmSettings) -> LmState:
+    """The start the fitter's main LM run begins from, on all LEDs (the benchmark gives it
+    to scipy): the best candidate, chosen on the coarse LEDs where the rig has them."""
+    sub = coarse_leds(rig)
+    if sub is None:
+        return ranked_starts(geo, y, settings)[0]
+    idx = torch.as_tensor(sub, device=y.device)
+    s0 = ranked_starts(geo.leds(idx), y[:, idx], settings)[0]
+    return initial_state(geo, y, s0.frame, torch.exp(s0.log_ax), torch.exp(s0.log_ay))
+
+
+def _coarse_to_fine(geo: PointGeometry, y: torch.Tensor, start: LmState, settings: LmSettings,
+                    cancel: Callable[[], bool] | None, coarse: torch.Tensor) -> LmState:
+    """LM on the coarse LEDs from ``start`` (a coarse state), then on all LEDs."""
+    cs = levenberg_marquardt(geo.leds(coarse), y[:, coarse], start, settings, cancel)
+    state = initial_state(geo, y, cs.frame, torch.exp(cs.log_ax), torch.exp(cs.log_ay))
+    state.iterations = cs.iterations
+    return levenberg_marquardt(geo, y, state, settings, cancel)
+
+
+def _retry_poor(geo: PointGeometry, y: torch.Tensor, state: LmState, alternatives: list[LmState],
+                settings: LmSettings, cancel: Callable[[], bool] | None,
+                coarse: torch.Tensor | None) -> LmState:
+    """Points whose fit is poor try every alternative start; each keeps its best result."""
     norm = torch.linalg.vector_norm(y, dim=-1)
     rel = torch.sqrt(state.cost) / torch.clamp(norm, min=1e-30)
     # "poor": well above the typical residual of this chunk (which reflects its noise level)
     threshold = max(RETRY_RESIDUAL, RETRY_FACTOR * float(rel.median()))
     retry = torch.nonzero(rel > threshold).squeeze(-1)
-    if retry.numel() == 0:
+    if retry.numel() == 0 or not alternatives:
         return state
-    # all fall-back starts of all poor points in one batch: one LM run, not one per start
-    k, m = len(starts) - 1, retry.numel()
+    # all alternatives of all poor points in one batch: one LM run, not one per start
+    k, m = len(alternatives), retry.numel()
     rep = retry.repeat(k)
-    alts = [alt.take(retry) for alt in starts[1:]]
+    alts = [alt.take(retry) for alt in alternatives]
     stacked = LmState(*(torch.cat([getattr(a, f) for a in alts]) for f in LmState.__dataclass_fields__))
-    cand = levenberg_marquardt(geo.select(rep), y[rep], stacked, settings, cancel)
+    if coarse is None:
+        cand = levenberg_marquardt(geo.select(rep), y[rep], stacked, settings, cancel)
+    else:
+        # coarse LM for every alternative, then all LEDs only for each point's best of them
+        sub = geo.select(rep)
+        cs = levenberg_marquardt(sub.leds(coarse), y[rep][:, coarse], stacked, settings, cancel)
+        lifted = initial_state(sub, y[rep], cs.frame, torch.exp(cs.log_ax), torch.exp(cs.log_ay))
+        pick = torch.argmin(lifted.cost.view(k, m), dim=0) * m + torch.arange(m, device=y.device)
+        best_alt = lifted.take(pick)
+        best_alt.iterations = cs.iterations[pick]
+        cand = levenberg_marquardt(geo.select(retry), y[retry], best_alt, settings, cancel)
+        k = 1
     best = state.take(retry)
     for j in range(k):
         c = cand.take(torch.arange(j * m, (j + 1) * m, device=y.device))
@@ -263,6 +326,8 @@ def fit_lumitexels(
     check_inputs(rig, lum, pos)
     settings = settings or LmSettings()
     rig_t = RigTensors.from_rig(rig, device, dtype)
+    sub = coarse_leds(rig)
+    coarse = None if sub is None else torch.as_tensor(sub, device=device)
     n = int(lum.shape[0])
     step = max(16, CHUNK_ELEMENTS // rig.num_leds)
     parts = []
@@ -274,7 +339,7 @@ def fit_lumitexels(
         rgb = rgb.unsqueeze(1) if rgb.ndim == 2 else rgb
         with torch.no_grad():
             parts.append(_fit_chunk(rig_t, rgb, pos[sl].to(device=device, dtype=dtype),
-                                    settings, saturation, cancel))
+                                    settings, saturation, cancel, coarse))
         if progress is not None:
             progress(sl.stop, n)
     if not parts:

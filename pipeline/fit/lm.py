@@ -193,7 +193,9 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
         lam[rej] = lam[rej] * 4.0
 
         small = (gain <= settings.ftol * ws.cost) | (moved <= settings.xtol)
-        done = (accept & small) | (reject & (lam[work] > settings.lambda_max))
+        # a rejected step that is already below xtol means the point sits at its minimum
+        # (noise floor): damping further would only shrink it (each try costs a model pass)
+        done = (accept & small) | (reject & ((lam[work] > settings.lambda_max) | (moved <= settings.xtol)))
         done |= accept & (cost_t <= exact * yy[work])
         state.converged[work[done]] = True
     return state

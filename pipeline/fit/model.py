@@ -46,6 +46,12 @@ class PointGeometry:
         return PointGeometry(self.wi[idx], self.h[idx], self.wo[idx], self.led_factor[idx],
                              self.fresnel[idx], self.spec_factor[idx])
 
+    def leds(self, idx: torch.Tensor) -> PointGeometry:
+        """The same points against a subset of the LEDs."""
+        return PointGeometry(self.wi[:, :, idx].contiguous(), self.h[:, :, idx].contiguous(), self.wo,
+                             self.led_factor[:, idx].contiguous(), self.fresnel[:, idx].contiguous(),
+                             self.spec_factor[:, idx].contiguous())
+
 
 def point_geometry(rig: RigTensors, position: torch.Tensor, weight: torch.Tensor | None = None
                    ) -> PointGeometry:

@@ -2,7 +2,7 @@
 
 Same model (numpy transcription of pipeline.fit.model, checked against it in the tests),
 same bounds (αx, αy in the fitter's box, ρd, ρs >= 0, normal in the upper hemisphere)
-and the same start (pipeline.fit.start.best_start). The normal is parameterised by
+and the same start (pipeline.fit.fitter.first_start). The normal is parameterised by
 spherical angles (θ, φ) with θ <= acos(normal_z_min), the tangent by its angle ψ in the
 plane ⟂ n, from the same continuous basis the starts use. scipy's bounded solver is the
 trust-region reflective method ('trf'); its Jacobian is by finite differences ('2-point').
