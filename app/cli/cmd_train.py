@@ -27,12 +27,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--validation-size", type=int, help="held-out lumitexels (default 10000)")
     p.add_argument("--validate-every", type=int, help="steps between validations (default 2000)")
     p.add_argument("--checkpoint-every", type=int, help="steps between checkpoints (default 2000)")
-    p.add_argument("--quantize-in-loop", action=argparse.BooleanOptionalAction, default=False,
-                   help="train through the 8-bit patterns, straight-through (default off: the "
-                   "paper's float training, measured better at ~1%% camera noise, docs/ldae.md)")
-    p.add_argument("--noise-in-loop", type=float, default=0.0,
+    p.add_argument("--quantize-in-loop", action=argparse.BooleanOptionalAction, default=True,
+                   help="train through the 8-bit patterns, straight-through (default on; "
+                   "--no-quantize-in-loop is the paper's float training)")
+    p.add_argument("--noise-in-loop", type=float, default=0.01,
                    help="relative Gaussian noise kappa on measurements during training (default "
-                   "0, the paper's; 0.05 pays off when measurements are noisier than ~3%%)")
+                   "0.01; 0 is the paper's)")
     p.add_argument("--distribution", choices=("anisotropic", "isotropic"), default="anisotropic")
     p.add_argument("--export", action="append", default=[],
                    help="also write each best model to this folder (repeatable)")
