@@ -33,15 +33,17 @@ def run_serve(args: argparse.Namespace) -> int:
     if not 1 <= args.slots <= 0xFFFE:
         raise LumistageError(f"--slots: {args.slots} is not in 1..65534")
     rig = load_rig(args.rig)
-    handle = start_virtual_controller(rig, port=None if args.pty else args.port, slots=args.slots)
-    print(f"virtual LED controller for rig {rig.name} ({rig.num_leds} LEDs, {args.slots} slots) "
-          f"at {handle.url}", flush=True)
-    print(f"connect with: --device {handle.url}   (Ctrl-C to stop)", flush=True)
     def on_term(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_term)  # a service manager's stop is a Ctrl-C too
+    handle = start_virtual_controller(rig, port=None if args.pty else args.port, slots=args.slots)
+    # announce only inside the try: a host may connect and stop us at once (Ctrl-C right
+    # after the line appears must still be a clean stop, not "interrupted")
     try:
+        print(f"virtual LED controller for rig {rig.name} ({rig.num_leds} LEDs, {args.slots} slots) "
+              f"at {handle.url}", flush=True)
+        print(f"connect with: --device {handle.url}   (Ctrl-C to stop)", flush=True)
         while handle.running:
             time.sleep(0.2)
     except KeyboardInterrupt:
