@@ -36,7 +36,10 @@ def run_serve(args: argparse.Namespace) -> int:
     def on_term(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, on_term)  # a service manager's stop is a Ctrl-C too
+    # a service manager's stop is a Ctrl-C too; and SIGINT is set explicitly because a
+    # process started from a background job inherits it ignored
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, on_term)
     handle = start_virtual_controller(rig, port=None if args.pty else args.port, slots=args.slots)
     # announce only inside the try: a host may connect and stop us at once (Ctrl-C right
     # after the line appears must still be a clean stop, not "interrupted")
