@@ -95,11 +95,15 @@ def check_inputs(rig: Rig, lumitexels: torch.Tensor, positions: torch.Tensor) ->
     if c != rig.num_leds:
         raise LumistageError(f"lumitexels: {c} entries per lumitexel, but rig {rig.name!r} has "
                              f"{rig.num_leds} LEDs")
+    check_positions(positions, int(lumitexels.shape[0]), "lumitexels")
+
+
+def check_positions(positions: torch.Tensor, n: int, of: str) -> None:
+    """Positions (n, 3) mm, finite; ``of`` names what they must match in the message."""
     if positions.ndim != 2 or positions.shape[1] != 3:
         raise LumistageError(f"positions: shape {tuple(positions.shape)} must be (N, 3) mm")
-    if positions.shape[0] != lumitexels.shape[0]:
-        raise LumistageError(f"positions: {positions.shape[0]} points, but lumitexels has "
-                             f"{lumitexels.shape[0]}")
+    if positions.shape[0] != n:
+        raise LumistageError(f"positions: {positions.shape[0]} points, but {of} has {n}")
     if not bool(torch.isfinite(positions).all()):
         raise LumistageError("positions: contains NaN or infinite values")
 
@@ -121,7 +125,7 @@ def _entry_weights(rgb: torch.Tensor, saturation: float | None) -> tuple[torch.T
     return weight, clipped.any(dim=-1), ~finite.all(dim=-1)
 
 
-def _canonical(frame: torch.Tensor, ax: torch.Tensor, ay: torch.Tensor
+def canonical(frame: torch.Tensor, ax: torch.Tensor, ay: torch.Tensor
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Normal, tangent, αx, αy with αx >= αy and the tangent's sign fixed (x, then y, >= 0)."""
     t, b, n = frame.unbind(1)
@@ -171,13 +175,13 @@ def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings
         flags[not_conv] |= int(FitFlags.NOT_CONVERGED)
 
     terms = evaluate(geo, frame, ax, ay)
-    rho_d, rho_s, residual = _colour_albedo(terms, rgb)
+    rho_d, rho_s, residual = colour_albedo(terms, rgb)
     rho_d[dark | few] = 0.0
     rho_s[dark | few] = 0.0
     if rho_d.shape[1] == 1:  # grey input: the same albedo in R, G, B
         rho_d, rho_s = rho_d.expand(-1, 3), rho_s.expand(-1, 3)
     _post_flags(flags, geo, terms, frame, ax, ay, rho_s.mean(dim=1), grey, settings, dark | few)
-    normal, tangent, ax, ay = _canonical(frame, ax, ay)
+    normal, tangent, ax, ay = canonical(frame, ax, ay)
     return FitResult(
         normal=normal.cpu().numpy().astype(np.float32),
         tangent=tangent.cpu().numpy().astype(np.float32),
@@ -208,6 +212,12 @@ def _fit_grey(geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
     return _retry_poor(geo, y, state, cstarts[1:], settings, cancel, coarse)
 
 
+def _on_all_leds(geo: PointGeometry, y: torch.Tensor, coarse_state: LmState) -> LmState:
+    """A coarse state's frame and roughness with albedos and cost on all LEDs."""
+    return initial_state(geo, y, coarse_state.frame, torch.exp(coarse_state.log_ax),
+                         torch.exp(coarse_state.log_ay))
+
+
 def first_start(rig: Rig, geo: PointGeometry, y: torch.Tensor, settings: LmSettings) -> LmState:
     """The start the fitter's main LM run begins from, on all LEDs (the benchmark gives it
     to scipy): the best candidate, chosen on the coarse LEDs where the rig has them."""
@@ -216,14 +226,14 @@ def first_start(rig: Rig, geo: PointGeometry, y: torch.Tensor, settings: LmSetti
         return ranked_starts(geo, y, settings)[0]
     idx = torch.as_tensor(sub, device=y.device)
     s0 = ranked_starts(geo.leds(idx), y[:, idx], settings)[0]
-    return initial_state(geo, y, s0.frame, torch.exp(s0.log_ax), torch.exp(s0.log_ay))
+    return _on_all_leds(geo, y, s0)
 
 
 def _coarse_to_fine(geo: PointGeometry, y: torch.Tensor, start: LmState, settings: LmSettings,
                     cancel: Callable[[], bool] | None, coarse: torch.Tensor) -> LmState:
     """LM on the coarse LEDs from ``start`` (a coarse state), then on all LEDs."""
     cs = levenberg_marquardt(geo.leds(coarse), y[:, coarse], start, settings, cancel)
-    state = initial_state(geo, y, cs.frame, torch.exp(cs.log_ax), torch.exp(cs.log_ay))
+    state = _on_all_leds(geo, y, cs)
     state.iterations = cs.iterations
     return levenberg_marquardt(geo, y, state, settings, cancel)
 
@@ -250,7 +260,7 @@ def _retry_poor(geo: PointGeometry, y: torch.Tensor, state: LmState, alternative
         # coarse LM for every alternative, then all LEDs only for each point's best of them
         sub = geo.select(rep)
         cs = levenberg_marquardt(sub.leds(coarse), y[rep][:, coarse], stacked, settings, cancel)
-        lifted = initial_state(sub, y[rep], cs.frame, torch.exp(cs.log_ax), torch.exp(cs.log_ay))
+        lifted = _on_all_leds(sub, y[rep], cs)
         pick = torch.argmin(lifted.cost.view(k, m), dim=0) * m + torch.arange(m, device=y.device)
         best_alt = lifted.take(pick)
         best_alt.iterations = cs.iterations[pick]
@@ -267,7 +277,7 @@ def _retry_poor(geo: PointGeometry, y: torch.Tensor, state: LmState, alternative
     return state
 
 
-def _colour_albedo(terms: Terms, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def colour_albedo(terms: Terms, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-channel NNLS ρd, ρs (n, 3) for fixed bases, and the relative RGB residual."""
     a, b, c, p, q = gram(terms.md, terms.ms, rgb)
     rho_d, rho_s = nnls2(a, b, c, p, q)

@@ -22,11 +22,10 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from pipeline.fit.fitter import FitResult, _canonical, check_inputs
+from pipeline.fit.fitter import FitResult, canonical, check_positions, colour_albedo
 from pipeline.fit.flags import FitFlags
 from pipeline.fit.lm import LmSettings, initial_state, levenberg_marquardt, project
 from pipeline.fit.model import evaluate, point_geometry
-from pipeline.fit.nnls import gram, nnls2
 from pipeline.fit.start import frame_from
 from pipeline.lumitexel import RigTensors
 from pipeline.rig import Rig
@@ -61,11 +60,12 @@ def refine_with_measurements(
         raise ValueError(f"noise must be in [0, 1), got {noise}")
     settings = replace(settings or LmSettings(), good_enough=noise)
     dt = torch.float32
-    b = torch.as_tensor(np.asarray(measurements, dtype=np.float32), device=device)
+    # torch.as_tensor takes numpy arrays and tensors on any device alike
+    b = torch.as_tensor(measurements, dtype=dt, device=device)
     if b.ndim != 3 or b.shape[1] != 3 or b.shape[2] != patterns.shape[0]:
         raise ValueError(f"measurements: shape {tuple(b.shape)} must be (N, 3, {patterns.shape[0]})")
-    pos = torch.as_tensor(np.asarray(positions, dtype=np.float32), device=device)
-    check_inputs(rig, torch.zeros(len(fit), rig.num_leds), pos)
+    pos = torch.as_tensor(positions, dtype=dt, device=device)
+    check_positions(pos, len(fit), "the fit")
     proj = patterns.to(device=device, dtype=dt)
     idx = np.flatnonzero((fit.flags & _SKIP) == 0)
     out = fit.take(np.arange(len(fit)))
@@ -83,14 +83,8 @@ def refine_with_measurements(
         state = initial_state(geo, grey, frame, ax, ay, proj)
         state = levenberg_marquardt(geo, grey, state, settings, cancel, proj)
         ax, ay = torch.exp(state.log_ax), torch.exp(state.log_ay)
-        terms = project(evaluate(geo, state.frame, ax, ay), proj)
-        a, bb, c, p, q = gram(terms.md, terms.ms, rgb)
-        rho_d, rho_s = nnls2(a, bb, c, p, q)
-        model = rho_d.unsqueeze(-1) * terms.md.unsqueeze(1) + rho_s.unsqueeze(-1) * terms.ms.unsqueeze(1)
-        err = torch.linalg.vector_norm((model - rgb).flatten(1), dim=-1)
-        norm = torch.linalg.vector_norm(rgb.flatten(1), dim=-1)
-        residual = torch.where(norm > 0, err / torch.clamp(norm, min=1e-30), err)
-        normal, tangent, ax, ay = _canonical(state.frame, ax, ay)
+        rho_d, rho_s, residual = colour_albedo(project(evaluate(geo, state.frame, ax, ay), proj), rgb)
+        normal, tangent, ax, ay = canonical(state.frame, ax, ay)
     out.normal[idx] = normal.cpu().numpy()
     out.tangent[idx] = tangent.cpu().numpy()
     out.alpha_x[idx] = ax.cpu().numpy()
