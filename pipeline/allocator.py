@@ -11,7 +11,6 @@ the process then holds on to its peak heap size, which reconstruction bounds any
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import sys
 
 _M_TRIM_THRESHOLD = -1
@@ -23,12 +22,10 @@ def keep_freed_memory() -> bool:
     """Apply the thresholds (Linux glibc); True when they were set, False elsewhere."""
     if not sys.platform.startswith("linux"):
         return False
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return False
     try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
+        # the process's own symbols include libc's: no library search (find_library would
+        # run ldconfig in a subprocess at every start)
+        mallopt = ctypes.CDLL(None).mallopt
     except (OSError, AttributeError):  # musl and others have no mallopt
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
