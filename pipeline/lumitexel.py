@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from pipeline.brdf import F0, dot3, local_frame, to_local
+from pipeline.brdf import F0, local_frame, to_local
 from pipeline.rig import Rig
 
 # Upper bound on points x LEDs evaluated at once (each costs ~100 bytes of temporaries).
@@ -85,33 +85,46 @@ def _profile(rig: RigTensors, cos_l: torch.Tensor) -> torch.Tensor:
 
 
 @dataclass(frozen=True)
-class ShadingGeometry:
-    """Per point and LED: local light and view directions and the non-BRDF factor of Eq. 1."""
+class _Shading:
+    """Per point and LED, what Eq. 1 needs besides the BRDF, in the point's local frame."""
 
-    wi: torch.Tensor  # (N, c, 3) local light directions
-    wo: torch.Tensor  # (N, 1, 3) local view direction
-    irradiance: torch.Tensor  # (N, c): E_l Ψ_l max(0, n·ωi) max(0, -n_l·ωi) / r²
+    led: torch.Tensor  # (N, c) E_l Ψ_l max(0, -n_l·ωi) / r²
+    wi: torch.Tensor  # (N, 3, c) local light directions, components contiguous
+    wo: torch.Tensor  # (N, 3) local view directions
+
+    def view(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """ωo's components as (N, 1) columns, and 1 where the point faces the camera."""
+        ox, oy, oz = (self.wo[:, k:k + 1] for k in range(3))
+        return ox, oy, oz, (oz > 0).to(self.wo.dtype)
 
 
-def shading_geometry(
-    rig: RigTensors, position: torch.Tensor, normal: torch.Tensor, tangent: torch.Tensor
-) -> ShadingGeometry:
-    """Geometry of Eq. 1 for points (N, 3) with normals and tangents (N, 3)."""
-    frame = local_frame(normal, tangent)  # (N, 3, 3)
-    # (N, c, 3) arrays are views of (N, 3, c) memory: each component is then a contiguous
-    # (N, c) block, which is what the elementwise BRDF arithmetic runs fastest on
-    d = (rig.positions.t().unsqueeze(0) - position.unsqueeze(-1)).transpose(1, 2)  # (N, c, 3)
-    r2 = dot3(d, d)
-    wi_world = d * torch.rsqrt(r2).unsqueeze(-1)
-    v = rig.camera_position.unsqueeze(0) - position  # (N, 3)
-    wo_world = v / torch.linalg.vector_norm(v, dim=-1, keepdim=True)
-    wi = torch.bmm(frame, wi_world.transpose(1, 2)).transpose(1, 2)
-    wo = to_local(frame, wo_world).unsqueeze(1)
-    cos_l = -dot3(wi_world, rig.normals.unsqueeze(0))
-    factor = rig.power.unsqueeze(0) * torch.clamp(wi[..., 2], min=0) * torch.clamp(cos_l, min=0)
+def _shading(rig: RigTensors, position: torch.Tensor, normal: torch.Tensor, tangent: torch.Tensor
+             ) -> _Shading:
+    frame = local_frame(normal, tangent)  # (N, 3, 3) rows t, b, n
+    d = rig.positions.t().unsqueeze(0) - position.unsqueeze(-1)  # (N, 3, c)
+    dx, dy, dz = d.unbind(1)
+    r2 = dx * dx + dy * dy + dz * dz
+    inv_r = torch.rsqrt(r2)
+    nl = rig.normals
+    cos_l = -(dx * nl[:, 0] + dy * nl[:, 1] + dz * nl[:, 2]) * inv_r
+    led = rig.power * torch.clamp(cos_l, min=0) / r2
     if rig.profile_table is not None:
-        factor = factor * _profile(rig, cos_l)
-    return ShadingGeometry(wi=wi, wo=wo, irradiance=factor / r2)
+        led = led * _profile(rig, cos_l)
+    wi = torch.bmm(frame, d) * inv_r.unsqueeze(1)
+    v = rig.camera_position.unsqueeze(0) - position
+    wo = to_local(frame, v / torch.linalg.vector_norm(v, dim=-1, keepdim=True))
+    return _Shading(led, wi, wo)
+
+
+def _diffuse(g: _Shading, seen: torch.Tensor) -> torch.Tensor:
+    return g.led * torch.clamp(g.wi[:, 2], min=0) * (seen / math.pi)
+
+
+def diffuse_terms(rig: RigTensors, position: torch.Tensor, normal: torch.Tensor, tangent: torch.Tensor
+                  ) -> torch.Tensor:
+    """The diffuse lumitexel per unit ρd (N, c), without the specular lobe's work."""
+    g = _shading(rig, position, normal, tangent)
+    return _diffuse(g, g.view()[3])
 
 
 def _as_column(x: torch.Tensor | float, ref: torch.Tensor) -> torch.Tensor:
@@ -129,32 +142,19 @@ def lumitexel_terms(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(diffuse, specular) lumitexels per unit ρd and ρs, each (N, c): m = ρd·Md + ρs·Ms.
 
-    The same Eq. 1 as ``shading_geometry`` with ``pipeline.brdf``'s lobes (the tests check
-    it against a per-LED float64 reference), arranged for speed, since this is the
-    training stream's inner loop: components are contiguous (N, c) blocks, the cos θi of
-    Eq. 1 cancels the BRDF's 1 / cos θi, the half vector is never normalised (with unit
-    ωi, ωo: |ωi + ωo|² = 2 (1 + ωi·ωo) and ωi·h = sqrt((1 + ωi·ωo) / 2)), and masks are
-    folded into factors that are zero anyway (where cos θi <= 0 the LED factor times
+    Eq. 1 with ``pipeline.brdf``'s lobes (the tests check it against a per-LED float64
+    reference built from them), arranged for speed, since this is the training stream's
+    inner loop: components are contiguous (N, c) blocks, the cos θi of Eq. 1 cancels the
+    BRDF's 1 / cos θi, the half vector is never normalised (with unit ωi, ωo:
+    |ωi + ωo|² = 2 (1 + ωi·ωo) and ωi·h = sqrt((1 + ωi·ωo) / 2)), and masks are folded
+    into factors that are zero anyway (where cos θi <= 0 the LED factor times
     max(0, cos θi) vanishes; ωi·n > 0 and ωo·n > 0 imply h·n > 0).
     """
-    frame = local_frame(normal, tangent)  # (N, 3, 3) rows t, b, n
-    d = rig.positions.t().unsqueeze(0) - position.unsqueeze(-1)  # (N, 3, c)
-    dx, dy, dz = d.unbind(1)
-    r2 = dx * dx + dy * dy + dz * dz
-    inv_r = torch.rsqrt(r2)
-    nl = rig.normals
-    cos_l = -(dx * nl[:, 0] + dy * nl[:, 1] + dz * nl[:, 2]) * inv_r
-    led = rig.power * torch.clamp(cos_l, min=0) / r2  # E Ψ max(0, cos θl) / r², Ψ below
-    if rig.profile_table is not None:
-        led = led * _profile(rig, cos_l)
-    wl = torch.bmm(frame, d) * inv_r.unsqueeze(1)  # local ωi, (N, 3, c)
-    wx, wy, wz = wl.unbind(1)
-    v = rig.camera_position.unsqueeze(0) - position
-    wo = to_local(frame, v / torch.linalg.vector_norm(v, dim=-1, keepdim=True))  # (N, 3)
-    ox, oy, oz = (wo[:, k:k + 1] for k in range(3))  # (N, 1) columns
-    seen = (oz > 0).to(d.dtype)
-    led_lit = led * (wz > 0).to(d.dtype)
-    diffuse = led * torch.clamp(wz, min=0) * (seen / math.pi)
+    g = _shading(rig, position, normal, tangent)
+    wx, wy, wz = g.wi.unbind(1)
+    ox, oy, oz, seen = g.view()
+    led_lit = g.led * (wz > 0).to(wz.dtype)
+    diffuse = _diffuse(g, seen)
 
     ax = _as_column(alpha_x, position)
     ay = _as_column(alpha_y, position)

@@ -31,8 +31,7 @@ def diffuse_basis(rig: Rig, positions: np.ndarray) -> np.ndarray:
     """Md (N, c): the diffuse lumitexel per unit albedo of flat points (normal +z) at ``positions``."""
     import torch
 
-    from pipeline.brdf import diffuse_lobe
-    from pipeline.lumitexel import RigTensors, shading_geometry
+    from pipeline.lumitexel import RigTensors, diffuse_terms
 
     rt = RigTensors.from_rig(rig, "cpu", torch.float64)
     pos = torch.as_tensor(np.asarray(positions, np.float64))
@@ -46,8 +45,7 @@ def diffuse_basis(rig: Rig, positions: np.ndarray) -> np.ndarray:
     with torch.no_grad():
         for s in range(0, n, step):
             sl = slice(s, s + step)
-            g = shading_geometry(rt, pos[sl], normal[sl], tangent[sl])  # Eq. 1 without the specular lobe
-            out[sl] = (g.irradiance * diffuse_lobe(g.wi, g.wo)).numpy()
+            out[sl] = diffuse_terms(rt, pos[sl], normal[sl], tangent[sl]).numpy()
     return out
 
 
