@@ -104,6 +104,7 @@ def test_progress_and_cancel(mini_rig, monkeypatch: pytest.MonkeyPatch) -> None:
     import pipeline.fit.fitter as fitter
 
     monkeypatch.setattr(fitter, "CHUNK_ELEMENTS", 640 * 16)  # chunks of 16 points
+    monkeypatch.setattr(fitter, "FUSED_CHUNK_ELEMENTS", 640 * 16)
     m, pos = _render(mini_rig, [[0, 0, 1]] * 40, [[1, 0, 0]] * 40, [0.5] * 40, [0.5] * 40,
                      [0.1] * 40, [0.1] * 40)
     seen: list[tuple[int, int]] = []

@@ -20,12 +20,17 @@ from pipeline.fit.flags import FitFlags
 from pipeline.fit.lm import LmSettings, LmState, initial_state, levenberg_marquardt
 from pipeline.fit.model import PointGeometry, Terms, evaluate, point_geometry
 from pipeline.fit.nnls import gram, nnls2
+from pipeline.fit.problem import uses_kernels
 from pipeline.fit.start import frame_from, ranked_starts
 from pipeline.lumitexel import RigTensors
 from pipeline.rig import Rig
 
 DEFAULT_ALPHA = 0.1  # roughness reported for points that are not fitted (DARK, FEW_SAMPLES)
-CHUNK_ELEMENTS = 1 << 20  # points x LEDs per chunk: ~200 MB of temporaries
+# points x LEDs evaluated at once by the torch model: ~200 MB of temporaries
+CHUNK_ELEMENTS = 1 << 20
+# points x LEDs fitted together when the fused kernels evaluate LM (they keep only the
+# ~36 bytes of geometry per entry, ~150 MB): bigger batches, fewer LM iterations in all
+FUSED_CHUNK_ELEMENTS = 1 << 22
 DARK_RATIO = 1e-3  # darker than a flat ρd = 0.001 diffuse point at the same place: DARK
 NO_SPECULAR_SHARE = 1e-3
 GRAZING_COS = 0.1
@@ -136,6 +141,12 @@ def canonical(frame: torch.Tensor, ax: torch.Tensor, ay: torch.Tensor
     return n, t, torch.maximum(ax, ay), torch.minimum(ax, ay)
 
 
+def _slices(n: int, num_leds: int) -> list[slice]:
+    """Point ranges small enough for the torch model's temporaries (CHUNK_ELEMENTS)."""
+    step = max(16, CHUNK_ELEMENTS // num_leds)
+    return [slice(a, min(n, a + step)) for a in range(0, n, step)]
+
+
 def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings: LmSettings,
                saturation: float | None, cancel: Callable[[], bool] | None,
                coarse: torch.Tensor | None = None) -> FitResult:
@@ -143,16 +154,18 @@ def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings
     weight, saturated, invalid = _entry_weights(rgb, saturation)
     rgb = torch.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0) * weight.unsqueeze(1)
     grey = rgb.mean(dim=1)
-    geo = point_geometry(rig_t, pos, weight)
+    slices = _slices(n_pts, rgb.shape[-1])
+    geo = PointGeometry.concatenate([point_geometry(rig_t, pos[sl], weight[sl]) for sl in slices])
     flags = torch.zeros(n_pts, dtype=torch.int64, device=dev)
     flags[saturated] |= int(FitFlags.SATURATED)
     flags[invalid] |= int(FitFlags.INVALID_INPUT)
 
     # darkness relative to a flat, faint diffuse point at the same place
     flat = frame_from(torch.tensor([[0.0, 0.0, 1.0]], dtype=dt, device=dev).expand(n_pts, 3))
-    ref = evaluate(geo, flat, torch.full((n_pts,), 0.1, dtype=dt, device=dev),
-                   torch.full((n_pts,), 0.1, dtype=dt, device=dev)).md
-    dark = torch.linalg.vector_norm(grey, dim=-1) <= DARK_RATIO * torch.linalg.vector_norm(ref, dim=-1)
+    faint = torch.full((n_pts,), 0.1, dtype=dt, device=dev)
+    ref = torch.cat([torch.linalg.vector_norm(evaluate(geo.select(_range(sl, dev)), flat[sl], faint[sl],
+                                                       faint[sl]).md, dim=-1) for sl in slices])
+    dark = torch.linalg.vector_norm(grey, dim=-1) <= DARK_RATIO * ref
     few = (weight * (geo.led_factor > 0)).sum(dim=-1) < 8
     flags[dark] |= int(FitFlags.DARK)
     flags[few & ~dark] |= int(FitFlags.FEW_SAMPLES)
@@ -166,6 +179,7 @@ def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings
         sub_geo = geo.select(fit_idx) if fit_idx.numel() < n_pts else geo
         sub_y = grey[fit_idx]
         state = _fit_grey(sub_geo, sub_y, settings, cancel, coarse)
+        del sub_geo
         frame[fit_idx] = state.frame
         ax[fit_idx] = torch.exp(state.log_ax)
         ay[fit_idx] = torch.exp(state.log_ay)
@@ -174,13 +188,19 @@ def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings
         not_conv[fit_idx] = ~state.converged
         flags[not_conv] |= int(FitFlags.NOT_CONVERGED)
 
-    terms = evaluate(geo, frame, ax, ay)
-    rho_d, rho_s, residual = colour_albedo(terms, rgb)
-    rho_d[dark | few] = 0.0
-    rho_s[dark | few] = 0.0
+    rho_d = torch.empty(n_pts, rgb.shape[1], dtype=dt, device=dev)
+    rho_s, residual = torch.empty_like(rho_d), torch.empty(n_pts, dtype=dt, device=dev)
+    for sl in slices:
+        part = geo.select(_range(sl, dev))
+        terms = evaluate(part, frame[sl], ax[sl], ay[sl])
+        rho_d[sl], rho_s[sl], residual[sl] = colour_albedo(terms, rgb[sl])
+        skipped = (dark | few)[sl]
+        rho_d[sl][skipped] = 0.0
+        rho_s[sl][skipped] = 0.0
+        _post_flags(flags[sl], part, terms, frame[sl], ax[sl], ay[sl], rho_s[sl].mean(dim=1), grey[sl],
+                    settings, skipped)
     if rho_d.shape[1] == 1:  # grey input: the same albedo in R, G, B
         rho_d, rho_s = rho_d.expand(-1, 3), rho_s.expand(-1, 3)
-    _post_flags(flags, geo, terms, frame, ax, ay, rho_s.mean(dim=1), grey, settings, dark | few)
     normal, tangent, ax, ay = canonical(frame, ax, ay)
     return FitResult(
         normal=normal.cpu().numpy().astype(np.float32),
@@ -193,6 +213,10 @@ def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings
         flags=flags.cpu().numpy().astype(np.uint32),
         iterations=iterations.cpu().numpy().astype(np.int32),
     )
+
+
+def _range(sl: slice, device: torch.device) -> torch.Tensor:
+    return torch.arange(sl.start, sl.stop, device=device)
 
 
 def _fit_grey(geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
@@ -339,7 +363,8 @@ def fit_lumitexels(
     sub = coarse_leds(rig)
     coarse = None if sub is None else torch.as_tensor(sub, device=device)
     n = int(lum.shape[0])
-    step = max(16, CHUNK_ELEMENTS // rig.num_leds)
+    fused = uses_kernels(torch.device(device), None)
+    step = max(16, (FUSED_CHUNK_ELEMENTS if fused else CHUNK_ELEMENTS) // rig.num_leds)
     parts = []
     for start in range(0, n, step):
         if cancel is not None and cancel():

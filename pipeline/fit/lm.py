@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import torch
 
 from pipeline.errors import CancelledError
-from pipeline.fit.model import NUM_PARAMS, PointGeometry, Terms, evaluate, rotate_frames
-from pipeline.fit.nnls import gram, nnls2
+from pipeline.fit.model import NUM_PARAMS, PointGeometry, rotate_frames
+from pipeline.fit.problem import PointProblems
 
 # shrink the working set once this share of it is still active (copying costs ~4 model ops)
 COMPACT_BELOW = 0.85
@@ -57,44 +57,14 @@ class LmState:
         return LmState(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
 
 
-def solve_albedo(terms: Terms, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Optimal ρd, ρs >= 0 for fixed bases and the resulting squared residual."""
-    a, b, c, p, q = gram(terms.md, terms.ms, y)
-    rd, rs = nnls2(a, b, c, p, q)
-    r = rd.unsqueeze(-1) * terms.md + rs.unsqueeze(-1) * terms.ms - y
-    return rd, rs, torch.sum(r * r, dim=-1)
-
-
-def project(terms: Terms, projection: torch.Tensor | None) -> Terms:
-    """The terms seen through linear measurements ``projection`` (k, c): (N, c) -> (N, k)."""
-    if projection is None:
-        return terms
-    pt = projection.t()
-    jac = None if terms.jac is None else torch.matmul(terms.jac, pt)
-    return Terms(terms.md @ pt, terms.ms @ pt, jac)
-
-
 def initial_state(geo: PointGeometry, y: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
                   alpha_y: torch.Tensor, projection: torch.Tensor | None = None) -> LmState:
     """The state at a given frame and roughness, with optimal albedos; see levenberg_marquardt."""
-    terms = project(evaluate(geo, frame, alpha_x, alpha_y), projection)
-    rd, rs, cost = solve_albedo(terms, y)
+    rd, rs, cost = PointProblems(geo, y, projection).trial(frame, alpha_x, alpha_y)
     n = len(geo)
     return LmState(frame, torch.log(alpha_x), torch.log(alpha_y), rd, rs, cost,
                    torch.zeros(n, dtype=torch.long, device=y.device),
                    torch.zeros(n, dtype=torch.bool, device=y.device))
-
-
-def _normal_equations(geo: PointGeometry, y: torch.Tensor, s: LmState, projection: torch.Tensor | None
-                      ) -> tuple[torch.Tensor, torch.Tensor]:
-    terms = project(evaluate(geo, s.frame, torch.exp(s.log_ax), torch.exp(s.log_ay), s.rho_d, s.rho_s),
-                    projection)
-    assert terms.jac is not None
-    jac = terms.jac  # (n, 7, c)
-    r = s.rho_d.unsqueeze(-1) * terms.md + s.rho_s.unsqueeze(-1) * terms.ms - y
-    jtj = torch.bmm(jac, jac.transpose(1, 2))
-    g = torch.bmm(jac, r.unsqueeze(-1)).squeeze(-1)
-    return jtj, g
 
 
 def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
@@ -114,7 +84,7 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
     g = torch.zeros(n, NUM_PARAMS, dtype=dt, device=dev)
     need_jac = torch.ones(n, dtype=torch.bool, device=dev)
     work = torch.arange(n, device=dev)  # points in the working set
-    wgeo, wy = geo, y
+    problems = PointProblems(geo, y, projection)
     eye = torch.eye(NUM_PARAMS, dtype=dt, device=dev)
     yy = torch.sum(y * y, dim=-1)
     # a point that fits to (about) the float precision is done
@@ -129,7 +99,8 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
             break
         if int(active_w.sum()) < COMPACT_BELOW * work.numel():
             keep = torch.nonzero(active_w).squeeze(-1)
-            work, wgeo, wy = work[keep], wgeo.select(keep), wy[keep]
+            work = work[keep]
+            problems.keep(keep)
             active_w = torch.ones(work.numel(), dtype=torch.bool, device=dev)
         ws = state.take(work)
         # Jacobians only where the point moved since the last one
@@ -137,8 +108,9 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
         if bool(nj.any()):
             jidx = torch.nonzero(nj).squeeze(-1)
             sub = ws.take(jidx)
-            jj, gg = _normal_equations(wgeo.select(jidx) if jidx.numel() < work.numel() else wgeo,
-                                       wy[jidx] if jidx.numel() < work.numel() else wy, sub, projection)
+            jj, gg = problems.normal_equations(jidx if jidx.numel() < work.numel() else None, sub.frame,
+                                               torch.exp(sub.log_ax), torch.exp(sub.log_ay), sub.rho_d,
+                                               sub.rho_s)
             jtj[work[jidx]] = jj
             g[work[jidx]] = gg
             need_jac[work[jidx]] = False
@@ -169,8 +141,7 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
         frame_t = rotate_frames(ws.frame, omega)
         lax_t = torch.clamp(ws.log_ax + step_a[:, 0], lo, hi)
         lay_t = torch.clamp(ws.log_ay + step_a[:, 1], lo, hi)
-        terms = project(evaluate(wgeo, frame_t, torch.exp(lax_t), torch.exp(lay_t)), projection)
-        rd_t, rs_t, cost_t = solve_albedo(terms, wy)
+        rd_t, rs_t, cost_t = problems.trial(frame_t, torch.exp(lax_t), torch.exp(lay_t))
 
         valid = (frame_t[:, 2, 2] >= settings.normal_z_min) & torch.isfinite(cost_t)
         accept = active_w & valid & (cost_t < ws.cost)

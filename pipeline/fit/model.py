@@ -46,6 +46,13 @@ class PointGeometry:
         return PointGeometry(self.wi[idx], self.h[idx], self.wo[idx], self.led_factor[idx],
                              self.fresnel[idx], self.spec_factor[idx])
 
+    @staticmethod
+    def concatenate(parts: list[PointGeometry]) -> PointGeometry:
+        if len(parts) == 1:
+            return parts[0]
+        names = PointGeometry.__dataclass_fields__
+        return PointGeometry(*(torch.cat([getattr(p, f) for p in parts]) for f in names))
+
     def leds(self, idx: torch.Tensor) -> PointGeometry:
         """The same points against a subset of the LEDs."""
         return PointGeometry(self.wi[:, :, idx].contiguous(), self.h[:, :, idx].contiguous(), self.wo,

@@ -24,8 +24,9 @@ import torch
 
 from pipeline.fit.fitter import FitResult, canonical, check_positions, colour_albedo
 from pipeline.fit.flags import FitFlags
-from pipeline.fit.lm import LmSettings, initial_state, levenberg_marquardt, project
+from pipeline.fit.lm import LmSettings, initial_state, levenberg_marquardt
 from pipeline.fit.model import evaluate, point_geometry
+from pipeline.fit.problem import project
 from pipeline.fit.start import frame_from
 from pipeline.lumitexel import RigTensors
 from pipeline.rig import Rig

@@ -1,0 +1,110 @@
+"""The fused CPU kernels compute exactly what the torch model computes, and fits agree."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.fit import fit_lumitexels, kernels
+from pipeline.fit.model import evaluate, point_geometry
+from pipeline.fit.nnls import gram
+from pipeline.fit.problem import PointProblems
+from pipeline.fit.start import frame_from
+from pipeline.fit.synthetic import synthetic_set
+from pipeline.lumitexel import RigTensors
+from pipeline.synthesis import sample_parameters
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba kernels not available")
+
+
+def _problem(rig, n: int, dtype: torch.dtype, seed: int = 0):
+    """Random points at perturbed parameters, incl. normals facing away from the camera."""
+    gen = torch.Generator().manual_seed(seed)
+    p = sample_parameters(n, rig.sample_region, gen, dtype=dtype)
+    rt = RigTensors.from_rig(rig, dtype=dtype)
+    weight = (torch.rand(n, rig.num_leds, generator=gen) > 0.1).to(dtype)  # dropped entries
+    geo = point_geometry(rt, p.position, weight)
+    normal = p.normal.clone()
+    normal[: n // 8, :2] *= 40.0  # grazing and back-facing normals: masks must agree
+    frame = frame_from(normal, p.tangent)
+    y = torch.rand(n, rig.num_leds, generator=gen, dtype=dtype) * weight * 0.01
+    return geo, frame, p, y
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_trial_gram_matches_torch_model(gt_rig, dtype: torch.dtype) -> None:
+    geo, frame, p, y = _problem(gt_rig, 40, dtype)
+    terms = evaluate(geo, frame, p.alpha_x, p.alpha_y)
+    a, b, c, pp, q = gram(terms.md.double(), terms.ms.double(), y.double())
+    ref = torch.stack([a, b, c, pp, q, (y.double() ** 2).sum(-1)], dim=-1).numpy()
+    out = np.empty((40, 6))
+    arrays = [t.numpy() for t in (geo.wi, geo.h, geo.wo, geo.led_factor, geo.spec_factor)]
+    kernels.trial_gram_kernel(np.arange(40), *arrays, frame.numpy(), p.alpha_x.numpy(),
+                              p.alpha_y.numpy(), y.numpy(), out)
+    tol = 1e-5 if dtype == torch.float32 else 1e-10
+    scale = np.abs(ref).max(axis=0)
+    assert np.all(np.abs(out - ref) <= tol * scale), np.abs(out - ref).max(axis=0) / scale
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_normal_equations_match_torch_jacobian(gt_rig, dtype: torch.dtype) -> None:
+    geo, frame, p, y = _problem(gt_rig, 40, dtype, seed=1)
+    terms = evaluate(geo, frame, p.alpha_x, p.alpha_y, p.rho_d, p.rho_s)
+    jac = terms.jac.double()
+    r = (p.rho_d[:, None] * terms.md + p.rho_s[:, None] * terms.ms - y).double()
+    ref_jtj = torch.bmm(jac, jac.transpose(1, 2)).numpy()
+    ref_g = torch.bmm(jac, r.unsqueeze(-1)).squeeze(-1).numpy()
+    # the kernel through PointProblems, on a working subset given by row indices
+    problems = PointProblems(geo, y)
+    assert problems.fused
+    sub = torch.arange(3, 40, 2)
+    problems.keep(sub)
+    jtj, g = problems.normal_equations(None, frame[sub], p.alpha_x[sub], p.alpha_y[sub],
+                                       p.rho_d[sub], p.rho_s[sub])
+    tol = 2e-5 if dtype == torch.float32 else 1e-10
+    for k, i in enumerate(sub.tolist()):
+        scale = np.abs(ref_jtj[i]).max() + 1e-300
+        assert np.abs(jtj[k].double().numpy() - ref_jtj[i]).max() <= tol * scale, i
+        gs = np.abs(ref_g[i]).max() + 1e-300
+        assert np.abs(g[k].double().numpy() - ref_g[i]).max() <= tol * max(gs, np.sqrt(scale) * 1e-3), i
+
+
+def test_trial_costs_match_the_torch_path(gt_rig, monkeypatch: pytest.MonkeyPatch) -> None:
+    geo, frame, p, y = _problem(gt_rig, 64, torch.float64, seed=2)
+    fused = PointProblems(geo, y).trial(frame, p.alpha_x, p.alpha_y)
+    monkeypatch.setenv("LUMISTAGE_FIT_KERNELS", "0")
+    plain = PointProblems(geo, y)
+    assert not plain.fused
+    ref = plain.trial(frame, p.alpha_x, p.alpha_y)
+    for ours, theirs in zip(fused, ref, strict=True):
+        assert torch.allclose(ours, theirs, rtol=1e-9, atol=1e-12 * float(theirs.abs().max()))
+
+
+def test_threads_split_points_without_changing_results(gt_rig) -> None:
+    geo, frame, p, y = _problem(gt_rig, 64, torch.float32, seed=3)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = PointProblems(geo, y).trial(frame, p.alpha_x, p.alpha_y)
+        torch.set_num_threads(2)
+        two = PointProblems(geo, y).trial(frame, p.alpha_x, p.alpha_y)
+    finally:
+        torch.set_num_threads(before)
+    for a, b in zip(one, two, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_fused_and_torch_fits_agree(gt_rig, monkeypatch: pytest.MonkeyPatch) -> None:
+    data = synthetic_set(gt_rig, 120, seed=5, noise=0.01)
+    keep = np.nonzero(data.visible)[0][:80]
+    lum, pos = data.lumitexels[keep], data.positions[keep]
+    fused = fit_lumitexels(gt_rig, lum, pos)
+    monkeypatch.setenv("LUMISTAGE_FIT_KERNELS", "0")
+    plain = fit_lumitexels(gt_rig, lum, pos)
+    # the same optimum: the two differ only in float32 rounding of the reductions
+    cos = np.clip(np.sum(fused.normal * plain.normal, axis=1), -1, 1)
+    angle = np.degrees(np.arccos(cos))
+    assert np.median(angle) < 0.01 and np.mean(angle < 0.1) >= 0.95
+    assert np.median(np.abs(fused.residual - plain.residual) / plain.residual) < 1e-3
+    assert np.all(np.isfinite(fused.residual))
