@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -13,6 +15,8 @@ from pipeline.fit.problem import PointProblems
 from pipeline.fit.start import frame_from
 from pipeline.fit.synthetic import synthetic_set
 from pipeline.lumitexel import RigTensors
+from pipeline.resources import resource_path
+from pipeline.rig import rig_from_dict
 from pipeline.synthesis import sample_parameters
 
 pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba kernels not available")
@@ -108,3 +112,26 @@ def test_fused_and_torch_fits_agree(gt_rig, monkeypatch: pytest.MonkeyPatch) -> 
     assert np.median(angle) < 0.01 and np.mean(angle < 0.1) >= 0.95
     assert np.median(np.abs(fused.residual - plain.residual) / plain.residual) < 1e-3
     assert np.all(np.isfinite(fused.residual))
+
+
+@pytest.mark.parametrize("profiled", [False, True])
+def test_point_geometry_kernel_matches_torch(mini_rig, profiled: bool,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    rig = mini_rig
+    if profiled:
+        doc = json.loads(resource_path("rigs", "mini.json").read_text())
+        for board in doc["boards"]:
+            board["profile"] = {"type": "cosine_power", "exponent": 1.5}
+        rig = rig_from_dict(doc)
+    rt = RigTensors.from_rig(rig, dtype=torch.float64)
+    assert (rt.profile_table is not None) == profiled
+    gen = torch.Generator().manual_seed(7)
+    pos = (torch.rand(30, 3, generator=gen, dtype=torch.float64) - 0.5) * 60
+    pos[:, 2] = 0
+    weight = (torch.rand(30, rig.num_leds, generator=gen) > 0.2).to(torch.float64)
+    fused = point_geometry(rt, pos, weight)
+    monkeypatch.setenv("LUMISTAGE_FIT_KERNELS", "0")
+    plain = point_geometry(rt, pos, weight)
+    for name in ("wi", "h", "wo", "led_factor", "fresnel", "spec_factor"):
+        a, b = getattr(fused, name), getattr(plain, name)
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-14 * float(b.abs().max())), name

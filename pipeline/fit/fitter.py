@@ -9,6 +9,7 @@ chunk entirely on ``device``; ``progress(done, total)`` is called after every ch
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 
@@ -160,11 +161,10 @@ def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings
     flags[saturated] |= int(FitFlags.SATURATED)
     flags[invalid] |= int(FitFlags.INVALID_INPUT)
 
-    # darkness relative to a flat, faint diffuse point at the same place
+    # darkness relative to a flat, faint diffuse point at the same place (its Md: n = z)
     flat = frame_from(torch.tensor([[0.0, 0.0, 1.0]], dtype=dt, device=dev).expand(n_pts, 3))
-    faint = torch.full((n_pts,), 0.1, dtype=dt, device=dev)
-    ref = torch.cat([torch.linalg.vector_norm(evaluate(geo.select(_range(sl, dev)), flat[sl], faint[sl],
-                                                       faint[sl]).md, dim=-1) for sl in slices])
+    ref = torch.linalg.vector_norm(geo.led_factor * torch.clamp(geo.wi[:, 2], min=0), dim=-1) / math.pi
+    ref = ref * (geo.wo[:, 2] > 0)
     dark = torch.linalg.vector_norm(grey, dim=-1) <= DARK_RATIO * ref
     few = (weight * (geo.led_factor > 0)).sum(dim=-1) < 8
     flags[dark] |= int(FitFlags.DARK)
@@ -191,7 +191,7 @@ def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings
     rho_d = torch.empty(n_pts, rgb.shape[1], dtype=dt, device=dev)
     rho_s, residual = torch.empty_like(rho_d), torch.empty(n_pts, dtype=dt, device=dev)
     for sl in slices:
-        part = geo.select(_range(sl, dev))
+        part = geo.part(sl)
         terms = evaluate(part, frame[sl], ax[sl], ay[sl])
         rho_d[sl], rho_s[sl], residual[sl] = colour_albedo(terms, rgb[sl])
         skipped = (dark | few)[sl]
@@ -213,10 +213,6 @@ def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings
         flags=flags.cpu().numpy().astype(np.uint32),
         iterations=iterations.cpu().numpy().astype(np.int32),
     )
-
-
-def _range(sl: slice, device: torch.device) -> torch.Tensor:
-    return torch.arange(sl.start, sl.stop, device=device)
 
 
 def _fit_grey(geo: PointGeometry, y: torch.Tensor, settings: LmSettings,

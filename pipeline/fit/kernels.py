@@ -226,10 +226,51 @@ def _normal_equations(idx, wi, h, wo, led_factor, spec_factor, frame, ax, ay, rh
             g[k, a] = jr[a]
 
 
+def _point_geometry(positions, led_pos, led_normal, power, table, camera, weight, f0,
+                    wi, h, wo, led_factor, fresnel, spec_factor):  # pragma: no cover
+    """model.point_geometry for points ``positions`` (n, 3); ``table`` (c, K) or (0, 0), ``weight``
+    (n, c) or (0, 0) for none. Writes wi, h (n, 3, c), wo (n, 3) and the three (n, c) factors."""
+    c = led_pos.shape[0]
+    k_max = table.shape[1] - 1
+    for i in range(positions.shape[0]):
+        px, py, pz = positions[i, 0], positions[i, 1], positions[i, 2]
+        vx, vy, vz = camera[0] - px, camera[1] - py, camera[2] - pz
+        inv_v = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
+        ox, oy, oz = vx * inv_v, vy * inv_v, vz * inv_v
+        wo[i, 0], wo[i, 1], wo[i, 2] = ox, oy, oz
+        for j in range(c):
+            dx, dy, dz = led_pos[j, 0] - px, led_pos[j, 1] - py, led_pos[j, 2] - pz
+            r2 = dx * dx + dy * dy + dz * dz
+            inv_r = 1.0 / math.sqrt(r2)
+            lx, ly, lz = dx * inv_r, dy * inv_r, dz * inv_r
+            hx, hy, hz = lx + ox, ly + oy, lz + oz
+            inv_h = 1.0 / max(math.sqrt(hx * hx + hy * hy + hz * hz), _EPS)
+            hx, hy, hz = hx * inv_h, hy * inv_h, hz * inv_h
+            cos_l = -(lx * led_normal[j, 0] + ly * led_normal[j, 1] + lz * led_normal[j, 2])
+            factor = power[j] * max(cos_l, 0.0) / r2
+            if k_max >= 0:
+                x = min(max(cos_l, 0.0), 1.0) * k_max
+                i0 = min(int(x), k_max - 1)  # x >= 0: truncation is floor
+                w = x - i0
+                v0 = table[j, i0]
+                factor *= v0 + w * (table[j, i0 + 1] - v0)
+            if weight.shape[0] > 0:
+                factor *= weight[i, j]
+            ch = min(max(lx * hx + ly * hy + lz * hz, 0.0), 1.0)
+            m = 1.0 - ch
+            fr = f0 + (1.0 - f0) * (m * m) * (m * m) * m
+            wi[i, 0, j], wi[i, 1, j], wi[i, 2, j] = lx, ly, lz
+            h[i, 0, j], h[i, 1, j], h[i, 2, j] = hx, hy, hz
+            led_factor[i, j] = factor
+            fresnel[i, j] = fr
+            spec_factor[i, j] = factor * fr
+
+
 if numba is not None:
     _jit = numba.njit(nogil=True, fastmath=True, cache=False, error_model="numpy")
     trial_gram_kernel: Callable[..., None] = _jit(_trial_gram)
     normal_equations_kernel: Callable[..., None] = _jit(_normal_equations)
+    point_geometry_kernel: Callable[..., None] = _jit(_point_geometry)
 
 
 _POOL: ThreadPoolExecutor | None = None

@@ -19,9 +19,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from pipeline.brdf import F0
+from pipeline.fit import kernels
 from pipeline.lumitexel import RigTensors, _profile
 
 _EPS = 1e-12
@@ -46,6 +48,11 @@ class PointGeometry:
         return PointGeometry(self.wi[idx], self.h[idx], self.wo[idx], self.led_factor[idx],
                              self.fresnel[idx], self.spec_factor[idx])
 
+    def part(self, sl: slice) -> PointGeometry:
+        """A contiguous range of the points, as views (no copy)."""
+        return PointGeometry(self.wi[sl], self.h[sl], self.wo[sl], self.led_factor[sl], self.fresnel[sl],
+                             self.spec_factor[sl])
+
     @staticmethod
     def concatenate(parts: list[PointGeometry]) -> PointGeometry:
         if len(parts) == 1:
@@ -63,6 +70,8 @@ class PointGeometry:
 def point_geometry(rig: RigTensors, position: torch.Tensor, weight: torch.Tensor | None = None
                    ) -> PointGeometry:
     """Geometry for points (N, 3); ``weight`` (N, c) in {0, 1} drops entries (saturated, NaN)."""
+    if position.device.type == "cpu" and kernels.available():
+        return _fused_point_geometry(rig, position, weight)
     d = rig.positions.unsqueeze(0) - position.unsqueeze(1)  # (N, c, 3)
     r2 = torch.sum(d * d, dim=-1)
     wi = d * torch.rsqrt(r2).unsqueeze(-1)
@@ -80,6 +89,28 @@ def point_geometry(rig: RigTensors, position: torch.Tensor, weight: torch.Tensor
     fresnel = F0 + (1.0 - F0) * (1.0 - c) ** 5
     return PointGeometry(wi.transpose(1, 2).contiguous(), h.transpose(1, 2).contiguous(), wo,
                          factor, fresnel, factor * fresnel)
+
+
+def _fused_point_geometry(rig: RigTensors, position: torch.Tensor, weight: torch.Tensor | None
+                          ) -> PointGeometry:
+    """point_geometry by the fused kernel: one pass, no (N, c, 3) temporaries."""
+    n, c, dt = int(position.shape[0]), rig.num_leds, rig.dtype
+    wi, h = torch.empty(n, 3, c, dtype=dt), torch.empty(n, 3, c, dtype=dt)
+    wo = torch.empty(n, 3, dtype=dt)
+    factor, fresnel, spec = (torch.empty(n, c, dtype=dt) for _ in range(3))
+    empty = np.zeros((0, 0), dtype=np.float64)
+    table = empty if rig.profile_table is None else rig.profile_table.contiguous().numpy()
+    w = empty if weight is None else weight.to(dt).contiguous().numpy()
+    pos = position.to(dt).contiguous().numpy()
+    leds = [t.contiguous().numpy() for t in (rig.positions, rig.normals, rig.power, rig.camera_position)]
+    outs = [t.numpy() for t in (wi, h, wo, factor, fresnel, spec)]
+
+    def run(sl: slice) -> None:
+        kernels.point_geometry_kernel(pos[sl], *leds[:3], table, leds[3], w[sl] if w.shape[0] else w, F0,
+                                      *(o[sl] for o in outs))
+
+    kernels.parallel_points(run, n, torch.get_num_threads())
+    return PointGeometry(wi, h, wo, factor, fresnel, spec)
 
 
 @dataclass
