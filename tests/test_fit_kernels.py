@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
 import torch
 
 from pipeline.fit import fit_lumitexels, kernels
+from pipeline.fit.lm import LmSettings, LmState, initial_state, levenberg_marquardt
 from pipeline.fit.model import evaluate, point_geometry
 from pipeline.fit.nnls import gram
 from pipeline.fit.problem import PointProblems
-from pipeline.fit.start import frame_from
+from pipeline.fit.start import frame_from, ranked_starts
 from pipeline.fit.synthetic import synthetic_set
 from pipeline.lumitexel import RigTensors
 from pipeline.resources import resource_path
@@ -135,3 +137,39 @@ def test_point_geometry_kernel_matches_torch(mini_rig, profiled: bool,
     for name in ("wi", "h", "wo", "led_factor", "fresnel", "spec_factor"):
         a, b = getattr(fused, name), getattr(plain, name)
         assert torch.allclose(a, b, rtol=1e-12, atol=1e-14 * float(b.abs().max())), name
+
+
+@pytest.mark.parametrize("on_bounds", [False, True])
+def test_compiled_lm_takes_the_torch_loops_steps(mini_rig, on_bounds: bool,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """Same starts, float64: the per-point compiled loop and the batched torch loop agree
+    (``on_bounds``: roughness starts on the box, so steps that push out are held)."""
+    data = synthetic_set(mini_rig, 90, seed=8, noise=0.01)
+    keep = np.nonzero(data.visible)[0][:60]
+    y = torch.as_tensor(data.lumitexels[keep], dtype=torch.float64)
+    pos = torch.as_tensor(data.positions[keep], dtype=torch.float64)
+    geo = point_geometry(RigTensors.from_rig(mini_rig, dtype=torch.float64), pos)
+    settings = LmSettings()
+    start = ranked_starts(geo, y, settings)[0]
+    if on_bounds:
+        start.log_ax[::2] = math.log(settings.alpha_min)
+        start.log_ay[1::2] = math.log(settings.alpha_max)
+        start = initial_state(geo, y, start.frame, start.log_ax.exp(), start.log_ay.exp())
+    fields = LmState.__dataclass_fields__
+
+    def copy(s: LmState) -> LmState:
+        return LmState(*(getattr(s, f).clone() for f in fields))
+
+    compiled = levenberg_marquardt(geo, y, copy(start), settings)
+    monkeypatch.setenv("LUMISTAGE_FIT_KERNELS", "0")
+    batched = levenberg_marquardt(geo, y, copy(start), settings)
+    assert compiled.converged.float().mean() >= 0.9
+    assert torch.equal(compiled.converged, batched.converged)
+    same_path = compiled.iterations == batched.iterations
+    assert same_path.float().mean() >= 0.9, (compiled.iterations, batched.iterations)
+    rel = (compiled.cost - batched.cost).abs() / batched.cost
+    assert float(rel[same_path].max()) < 1e-6
+    n_c, n_b = compiled.frame[:, 2], batched.frame[:, 2]
+    angle = torch.rad2deg(torch.arccos(torch.clamp((n_c * n_b).sum(-1), max=1.0)))
+    assert float(angle[same_path].max()) < 1e-3
+    assert torch.allclose(compiled.log_ax[same_path], batched.log_ax[same_path], atol=1e-5)

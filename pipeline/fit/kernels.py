@@ -279,15 +279,20 @@ _POOL: ThreadPoolExecutor | None = None
 MIN_POINTS_PER_THREAD = 8  # below this a thread costs more than it saves
 
 
-def parallel_points(run: Callable[[slice], None], n: int, threads: int) -> None:
-    """Call ``run(slice)`` over [0, n) split into contiguous parts, one per thread."""
-    parts = max(1, min(threads, n // MIN_POINTS_PER_THREAD))
-    if parts == 1:
+def parallel_points(run: Callable[[slice], None], n: int, threads: int, balance: bool = False) -> None:
+    """Call ``run(slice)`` over [0, n) in contiguous parts on ``threads`` threads.
+
+    ``balance``: four parts per thread, handed out as threads free up (for work whose cost
+    varies from point to point, like LM iterations); otherwise one part per thread.
+    """
+    per_thread = 4 if balance else 1
+    parts = max(1, min(threads * per_thread, n // MIN_POINTS_PER_THREAD))
+    if parts == 1 or threads <= 1:
         run(slice(0, n))
         return
     global _POOL
-    if _POOL is None or _POOL._max_workers < parts:  # grow the shared pool
-        _POOL = ThreadPoolExecutor(max_workers=parts, thread_name_prefix="lumistage-fit")
+    if _POOL is None or _POOL._max_workers < threads:  # grow the shared pool
+        _POOL = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="lumistage-fit")
     cuts = np.linspace(0, n, parts + 1).astype(int)
     futures = [_POOL.submit(run, slice(int(a), int(b))) for a, b in itertools.pairwise(cuts)]
     for f in futures:

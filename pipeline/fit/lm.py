@@ -15,14 +15,19 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from pipeline.errors import CancelledError
+from pipeline.fit import lm_kernel
+from pipeline.fit.kernels import parallel_points
 from pipeline.fit.model import NUM_PARAMS, PointGeometry, rotate_frames
-from pipeline.fit.problem import PointProblems
+from pipeline.fit.problem import PointProblems, uses_kernels
 
 # shrink the working set once this share of it is still active (copying costs ~4 model ops)
 COMPACT_BELOW = 0.85
+# points per block of the compiled loop: cancel() is polled between blocks (~0.1-0.5 s)
+COMPILED_BLOCK = 512
 
 
 @dataclass(frozen=True)
@@ -75,7 +80,12 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
 
     ``y`` is (N, c), the lumitexels; with ``projection`` (k, c) it is (N, k), measurements
     ``projection @ lumitexel``, and the fit minimises the residual of those instead.
+    On the CPU without a projection the compiled per-point loop of lm_kernel runs instead.
     """
+    # a point that fits to (about) the float precision is done
+    exact = max((10.0 * torch.finfo(y.dtype).eps) ** 2, settings.good_enough ** 2)
+    if uses_kernels(y.device, projection):
+        return _compiled(geo, y, state, settings, cancel, exact)
     n = len(geo)
     dev, dt = y.device, y.dtype
     lo, hi = math.log(settings.alpha_min), math.log(settings.alpha_max)
@@ -87,8 +97,6 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
     problems = PointProblems(geo, y, projection)
     eye = torch.eye(NUM_PARAMS, dtype=dt, device=dev)
     yy = torch.sum(y * y, dim=-1)
-    # a point that fits to (about) the float precision is done
-    exact = max((10.0 * torch.finfo(dt).eps) ** 2, settings.good_enough ** 2)
     state.converged |= state.cost <= exact * yy
 
     for _ in range(settings.max_iterations):
@@ -169,4 +177,43 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
         done = (accept & small) | (reject & ((lam[work] > settings.lambda_max) | (moved <= settings.xtol)))
         done |= accept & (cost_t <= exact * yy[work])
         state.converged[work[done]] = True
+    return state
+
+
+def _compiled(geo: PointGeometry, y: torch.Tensor, state: LmState, settings: LmSettings,
+              cancel: Callable[[], bool] | None, exact: float) -> LmState:
+    """levenberg_marquardt by lm_kernel.lm_points: blocks of points over threads."""
+    n = len(geo)
+    arrays = tuple(a.contiguous().numpy() for a in (geo.wi, geo.h, geo.wo, geo.led_factor, geo.spec_factor))
+    yn = y.contiguous().numpy()
+    s = np.zeros(12)
+    s[[lm_kernel.LO, lm_kernel.HI]] = math.log(settings.alpha_min), math.log(settings.alpha_max)
+    s[lm_kernel.NZ_MIN], s[lm_kernel.MAX_IT] = settings.normal_z_min, settings.max_iterations
+    s[lm_kernel.FTOL], s[lm_kernel.XTOL] = settings.ftol, settings.xtol
+    s[lm_kernel.LAM0], s[lm_kernel.LAM_MAX] = settings.lambda_init, settings.lambda_max
+    s[lm_kernel.MAX_ROT], s[lm_kernel.MAX_LA] = settings.max_rotation, settings.max_log_alpha_step
+    s[lm_kernel.EXACT] = exact
+    frames = state.frame.to(torch.float64).contiguous().numpy().copy()
+    values = torch.stack([state.log_ax, state.log_ay, state.rho_d, state.rho_s, state.cost],
+                         dim=1).to(torch.float64)
+    states = torch.cat([values, state.iterations.unsqueeze(1).to(torch.float64),
+                        state.converged.unsqueeze(1).to(torch.float64)], dim=1).contiguous().numpy().copy()
+    idx = np.arange(n, dtype=np.int64)
+    threads = torch.get_num_threads()
+    for start in range(0, n, COMPILED_BLOCK):
+        if cancel is not None and cancel():
+            raise CancelledError("fitting cancelled")
+        block = slice(start, min(n, start + COMPILED_BLOCK))
+
+        def run(part: slice, block: slice = block) -> None:
+            lm_kernel.lm_points(idx[block][part], *arrays, yn, s, frames[block][part], states[block][part])
+
+        parallel_points(run, block.stop - block.start, threads, balance=True)
+    dt = y.dtype
+    out = torch.from_numpy(states)
+    state.frame = torch.from_numpy(frames).to(dt)
+    state.log_ax, state.log_ay = out[:, 0].to(dt), out[:, 1].to(dt)
+    state.rho_d, state.rho_s, state.cost = out[:, 2].to(dt), out[:, 3].to(dt), out[:, 4].to(dt)
+    state.iterations = out[:, 5].to(torch.long)
+    state.converged = out[:, 6] > 0
     return state
