@@ -34,10 +34,19 @@ except ImportError:  # pragma: no cover - numba is a dependency; this guards bro
 
 
 def njit(fn: Callable[..., object]) -> Callable[..., object]:
-    """Compile ``fn`` with numba when it is first called (GIL released); as is without numba."""
+    """Compile ``fn`` with numba when it is first called (GIL released); as is without numba.
+
+    Compiled code is cached on disk (numba's cache, next to the source or in the user's
+    cache folder), so only the first fit on a machine pays the ~20 s of compiling; where
+    no cache location exists (a frozen app without sources) every process compiles.
+    """
     if numba is None:  # pragma: no cover
         return fn
-    return numba.njit(nogil=True, fastmath=True, cache=False, error_model="numpy")(fn)
+    options = {"nogil": True, "fastmath": True, "error_model": "numpy"}
+    try:
+        return numba.njit(cache=True, **options)(fn)
+    except RuntimeError:  # pragma: no cover - "no locator available": no cache, still compiled
+        return numba.njit(cache=False, **options)(fn)
 
 _EPS = 1e-12
 _INV_PI = 1.0 / math.pi

@@ -83,9 +83,18 @@ def rotate_frame(f, wx, wy, wz, out):  # pragma: no cover
         theta = math.sqrt(theta2)
         a = math.sin(theta) / theta
         b = (1.0 - math.cos(theta)) / theta2
-    k = np.array(((0.0, -wz, wy), (wz, 0.0, -wx), (-wy, wx, 0.0)))
-    q = np.eye(3) + a * k + b * (k @ k)
-    new = q.T @ f
+    # Q = I + a K + b K², K = [ω]x; the new rows are (Qᵀ F)
+    kk = ((0.0, -wz, wy), (wz, 0.0, -wx), (-wy, wx, 0.0))
+    new = np.empty((3, 3))
+    for r in range(3):
+        for cc in range(3):
+            acc = 0.0
+            for m in range(3):
+                # Q[m, r] = δ + a K[m, r] + b (K²)[m, r], (K²)[m, r] = Σ_l K[m, l] K[l, r]
+                k2 = kk[m][0] * kk[0][r] + kk[m][1] * kk[1][r] + kk[m][2] * kk[2][r]
+                qmr = (1.0 if m == r else 0.0) + a * kk[m][r] + b * k2
+                acc += qmr * f[m, cc]
+            new[r, cc] = acc
     nn = math.sqrt(new[2, 0] ** 2 + new[2, 1] ** 2 + new[2, 2] ** 2)
     n0, n1, n2 = new[2, 0] / nn, new[2, 1] / nn, new[2, 2] / nn
     d = new[0, 0] * n0 + new[0, 1] * n1 + new[0, 2] * n2

@@ -75,7 +75,8 @@ class PointProblems:
             return solve_albedo(terms, self.y)
         n, dt = len(self), frame.dtype
         out = np.empty((n, 6))
-        f, ax, ay = (t.contiguous().numpy() for t in (frame, alpha_x, alpha_y))
+        # parameters in float64 (as in the compiled LM): one compiled variant per geometry dtype
+        f, ax, ay = (t.to(torch.float64).contiguous().numpy() for t in (frame, alpha_x, alpha_y))
 
         def run(sl: slice) -> None:
             kernels.trial_gram_kernel(self.rows[sl], *self._arrays, f[sl], ax[sl], ay[sl], self._y, out[sl])
@@ -102,7 +103,8 @@ class PointProblems:
         rows = self.rows if sub is None else self.rows[sub.numpy()]
         n, dt = rows.shape[0], frame.dtype
         jtj, g = np.empty((n, 7, 7)), np.empty((n, 7))
-        f, ax, ay, rd, rs = (t.contiguous().numpy() for t in (frame, alpha_x, alpha_y, rho_d, rho_s))
+        f, ax, ay, rd, rs = (t.to(torch.float64).contiguous().numpy()
+                             for t in (frame, alpha_x, alpha_y, rho_d, rho_s))
 
         def run(sl: slice) -> None:
             kernels.normal_equations_kernel(rows[sl], *self._arrays, f[sl], ax[sl], ay[sl], rd[sl], rs[sl],
