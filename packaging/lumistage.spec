@@ -79,6 +79,9 @@ a = Analysis(  # noqa: F821
     runtime_hooks=[],
     excludes=excludes,
     noarchive=False,
+    # the fitter's numba kernels are cached on disk keyed by their source file: ship the
+    # sources too, or every process would compile them again (~15 s)
+    module_collection_mode={"pipeline.fit": "pyz+py"},
 )
 a.binaries = [e for e in a.binaries if _keep(e)]
 a.datas = [e for e in a.datas if _keep(e)]
