@@ -20,6 +20,7 @@ $(STAMP): pyproject.toml
 	  || $(BIN)/python -m pip install -q torch --index-url $(TORCH_CPU_INDEX) \
 	  || $(BIN)/python -m pip install -q torch
 	$(BIN)/python -m pip install -q -e ".[dev]"
+	$(BIN)/python -m pipeline.fit.warmup  # compile the fitting kernels once (numba's cache)
 	touch $(STAMP)
 
 run: setup

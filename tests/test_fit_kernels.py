@@ -173,3 +173,12 @@ def test_compiled_lm_takes_the_torch_loops_steps(mini_rig, on_bounds: bool,
     angle = torch.rad2deg(torch.arccos(torch.clamp((n_c * n_b).sum(-1), max=1.0)))
     assert float(angle[same_path].max()) < 1e-3
     assert torch.allclose(compiled.log_ax[same_path], batched.log_ax[same_path], atol=1e-5)
+
+
+def test_warm_up_compiles_every_kernel_for_float32() -> None:
+    from pipeline.fit import lm_kernel
+    from pipeline.fit.warmup import warm_up
+
+    assert warm_up() > 0
+    for kernel in (kernels.point_geometry_kernel, kernels.trial_gram_kernel, lm_kernel.lm_points):
+        assert any("float32" in str(sig) for sig in kernel.signatures), kernel
