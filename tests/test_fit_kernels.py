@@ -13,7 +13,7 @@ from pipeline.fit import fit_lumitexels, kernels
 from pipeline.fit.lm import LmSettings, LmState, initial_state, levenberg_marquardt
 from pipeline.fit.model import evaluate, point_geometry
 from pipeline.fit.nnls import gram
-from pipeline.fit.problem import PointProblems
+from pipeline.fit.problem import trial_costs, uses_kernels
 from pipeline.fit.start import frame_from, ranked_starts
 from pipeline.fit.synthetic import synthetic_set
 from pipeline.lumitexel import RigTensors
@@ -61,28 +61,25 @@ def test_normal_equations_match_torch_jacobian(gt_rig, dtype: torch.dtype) -> No
     r = (p.rho_d[:, None] * terms.md + p.rho_s[:, None] * terms.ms - y).double()
     ref_jtj = torch.bmm(jac, jac.transpose(1, 2)).numpy()
     ref_g = torch.bmm(jac, r.unsqueeze(-1)).squeeze(-1).numpy()
-    # the kernel through PointProblems, on a working subset given by row indices
-    problems = PointProblems(geo, y)
-    assert problems.fused
-    sub = torch.arange(3, 40, 2)
-    problems.keep(sub)
-    jtj, g = problems.normal_equations(None, frame[sub], p.alpha_x[sub], p.alpha_y[sub],
-                                       p.rho_d[sub], p.rho_s[sub])
+    arrays = [t.numpy() for t in (geo.wi, geo.h, geo.wo, geo.led_factor, geo.spec_factor)]
+    params = [t.double().numpy() for t in (frame, p.alpha_x, p.alpha_y, p.rho_d, p.rho_s)]
     tol = 2e-5 if dtype == torch.float32 else 1e-10
-    for k, i in enumerate(sub.tolist()):
+    jtj, g = np.empty((7, 7)), np.empty(7)
+    for i in range(3, 40, 2):
+        kernels.point_normal_equations(i, *arrays, y.numpy(), *(a[i] for a in params), jtj, g)
         scale = np.abs(ref_jtj[i]).max() + 1e-300
-        assert np.abs(jtj[k].double().numpy() - ref_jtj[i]).max() <= tol * scale, i
+        assert np.abs(jtj - ref_jtj[i]).max() <= tol * scale, i
         gs = np.abs(ref_g[i]).max() + 1e-300
-        assert np.abs(g[k].double().numpy() - ref_g[i]).max() <= tol * max(gs, np.sqrt(scale) * 1e-3), i
+        assert np.abs(g - ref_g[i]).max() <= tol * max(gs, np.sqrt(scale) * 1e-3), i
 
 
 def test_trial_costs_match_the_torch_path(gt_rig, monkeypatch: pytest.MonkeyPatch) -> None:
     geo, frame, p, y = _problem(gt_rig, 64, torch.float64, seed=2)
-    fused = PointProblems(geo, y).trial(frame, p.alpha_x, p.alpha_y)
+    assert uses_kernels(y.device, None)
+    fused = trial_costs(geo, y, frame, p.alpha_x, p.alpha_y)
     monkeypatch.setenv("LUMISTAGE_FIT_KERNELS", "0")
-    plain = PointProblems(geo, y)
-    assert not plain.fused
-    ref = plain.trial(frame, p.alpha_x, p.alpha_y)
+    assert not uses_kernels(y.device, None)
+    ref = trial_costs(geo, y, frame, p.alpha_x, p.alpha_y)
     for ours, theirs in zip(fused, ref, strict=True):
         assert torch.allclose(ours, theirs, rtol=1e-9, atol=1e-12 * float(theirs.abs().max()))
 
@@ -92,9 +89,9 @@ def test_threads_split_points_without_changing_results(gt_rig) -> None:
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
-        one = PointProblems(geo, y).trial(frame, p.alpha_x, p.alpha_y)
+        one = trial_costs(geo, y, frame, p.alpha_x, p.alpha_y)
         torch.set_num_threads(2)
-        two = PointProblems(geo, y).trial(frame, p.alpha_x, p.alpha_y)
+        two = trial_costs(geo, y, frame, p.alpha_x, p.alpha_y)
     finally:
         torch.set_num_threads(before)
     for a, b in zip(one, two, strict=True):

@@ -1,14 +1,17 @@
-"""Fused CPU kernels for the fitter's two hot operations (numba, compiled when first used).
+"""Fused CPU kernels for the fitter's hot operations (numba, compiled when first used).
 
 The torch model (:mod:`pipeline.fit.model`) builds every per-LED quantity as its own
 (points x LEDs) array: a Jacobian pass is ~80 memory-bound array operations and a
 7-row Jacobian that is only ever reduced to JᵀJ and Jᵀr. These kernels compute exactly
 the same model, LED by LED in registers, and return only the per-point reductions:
 
-- :func:`trial_gram`: for a trial frame and roughness, the inner products of the
-  diffuse and specular bases with each other and with the target (what the exact
-  two-variable NNLS of the albedos needs), no bases stored.
-- :func:`normal_equations`: JᵀJ (7 x 7) and Jᵀr (7) at the current parameters.
+- :func:`point_gram` (over many points: :func:`trial_gram_kernel`): for a trial frame and
+  roughness, the inner products of the diffuse and specular bases with each other and
+  with the target (what the exact two-variable NNLS of the albedos needs), no bases
+  stored.
+- :func:`point_normal_equations`: JᵀJ (7 x 7) and Jᵀr (7) at the current parameters
+  (called per point by the compiled LM loop, :mod:`pipeline.fit.lm_kernel`).
+- :func:`point_geometry_kernel`: ``model.point_geometry`` in one pass.
 
 Reductions are accumulated in float64 whatever the input precision, so the cost of a
 float32 fit is still resolved at the noise-free optimum. Kernels release the GIL;
@@ -232,15 +235,6 @@ def point_normal_equations(i, wi, h, wo, led_factor, spec_factor, y, f, axk, ayk
             jtj[b, a] = acc[q]
             q += 1
         g[a] = jr[a]
-
-
-@njit
-def normal_equations_kernel(idx, wi, h, wo, led_factor, spec_factor, frame, ax, ay, rho_d, rho_s, y,
-                            jtj, g):  # pragma: no cover
-    """jtj[k], g[k] = point_normal_equations of point idx[k] at the k-th parameters."""
-    for k in range(idx.shape[0]):
-        point_normal_equations(idx[k], wi, h, wo, led_factor, spec_factor, y, frame[k], ax[k], ay[k],
-                               rho_d[k], rho_s[k], jtj[k], g[k])
 
 
 @njit

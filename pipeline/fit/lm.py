@@ -22,7 +22,7 @@ from pipeline.errors import CancelledError
 from pipeline.fit import lm_kernel
 from pipeline.fit.kernels import parallel_points
 from pipeline.fit.model import NUM_PARAMS, PointGeometry, rotate_frames
-from pipeline.fit.problem import PointProblems, uses_kernels
+from pipeline.fit.problem import PointProblems, trial_costs, uses_kernels
 
 # shrink the working set once this share of it is still active (copying costs ~4 model ops)
 COMPACT_BELOW = 0.85
@@ -65,7 +65,7 @@ class LmState:
 def initial_state(geo: PointGeometry, y: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
                   alpha_y: torch.Tensor, projection: torch.Tensor | None = None) -> LmState:
     """The state at a given frame and roughness, with optimal albedos; see levenberg_marquardt."""
-    rd, rs, cost = PointProblems(geo, y, projection).trial(frame, alpha_x, alpha_y)
+    rd, rs, cost = trial_costs(geo, y, frame, alpha_x, alpha_y, projection)
     n = len(geo)
     return LmState(frame, torch.log(alpha_x), torch.log(alpha_y), rd, rs, cost,
                    torch.zeros(n, dtype=torch.long, device=y.device),

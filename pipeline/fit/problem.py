@@ -1,11 +1,12 @@
-"""The per-point least-squares problems of one LM run, and the two things LM asks of them.
+"""The per-point least-squares problems of the fitter, and what LM asks of them.
 
-LM needs, for the points still in its working set, (1) the exact-NNLS albedos and cost
-of a trial frame and roughness and (2) the normal equations JᵀJ, Jᵀr at the current
-parameters. On the CPU without a measurement projection these come from the fused
-kernels of :mod:`pipeline.fit.kernels`, which read the points' geometry in place
-through row indices; otherwise (CUDA, a projection, numba missing) from the torch model,
-which works on compacted copies of the working set.
+Two things are needed: (1) the exact-NNLS albedos and cost of a trial frame and
+roughness, for starts and LM steps, and (2) the normal equations JᵀJ, Jᵀr at the current
+parameters. On the CPU without a measurement projection, :func:`trial_costs` uses the
+fused kernel of :mod:`pipeline.fit.kernels` and LM runs compiled per point
+(:mod:`pipeline.fit.lm_kernel`); elsewhere (CUDA, a projection, numba missing or
+switched off) :class:`PointProblems` evaluates both with the torch model for the batched
+loop, on compacted copies of its working set.
 """
 
 from __future__ import annotations
@@ -36,79 +37,61 @@ def solve_albedo(terms: Terms, y: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
 
 
 def uses_kernels(device: torch.device, projection: torch.Tensor | None) -> bool:
-    """Whether LM on ``device`` evaluates through the fused kernels."""
+    """Whether fits on ``device`` evaluate through the fused kernels."""
     return projection is None and device.type == "cpu" and kernels.available()
 
 
-class PointProblems:
-    """Targets ``y`` (N, c) (or measurements (N, k) with ``projection``) of points ``geo``.
+def trial_costs(geo: PointGeometry, y: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
+                alpha_y: torch.Tensor, projection: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """ρd, ρs (exact NNLS) and the squared residual of every point at the given parameters."""
+    if not uses_kernels(y.device, projection):
+        return solve_albedo(project(evaluate(geo, frame, alpha_x, alpha_y), projection), y)
+    n, dt = len(geo), frame.dtype
+    arrays = tuple(a.contiguous().numpy() for a in (geo.wi, geo.h, geo.wo, geo.led_factor, geo.spec_factor))
+    yn = y.contiguous().numpy()
+    rows = np.arange(n, dtype=np.int64)
+    out = np.empty((n, 6))
+    # parameters in float64 (as in the compiled LM): one compiled variant per geometry dtype
+    f, ax, ay = (t.to(torch.float64).contiguous().numpy() for t in (frame, alpha_x, alpha_y))
 
-    The working set starts as all N points; :meth:`keep` narrows it. Every method takes
-    and returns tensors aligned with the current working set.
+    def run(sl: slice) -> None:
+        kernels.trial_gram_kernel(rows[sl], *arrays, f[sl], ax[sl], ay[sl], yn, out[sl])
+
+    kernels.parallel_points(run, n, torch.get_num_threads())
+    a, b, c, p, q, yy = torch.from_numpy(out).unbind(1)
+    rd, rs = nnls2(a, b, c, p, q)
+    # from the float64 Gram entries: exact enough to rank trials at the noise-free optimum
+    cost = yy - 2.0 * (rd * p + rs * q) + rd * rd * a + 2.0 * rd * rs * b + rs * rs * c
+    return rd.to(dt), rs.to(dt), torch.clamp(cost, min=0).to(dt)
+
+
+class PointProblems:
+    """Targets ``y`` (N, c) (or measurements (N, k) with ``projection``) of points ``geo``,
+    for the batched torch loop: a working set that :meth:`keep` narrows, and the torch
+    model's trial costs and normal equations on it (tensors aligned with the working set).
     """
 
     def __init__(self, geo: PointGeometry, y: torch.Tensor, projection: torch.Tensor | None = None):
-        self.projection = projection
-        self.fused = uses_kernels(geo.wi.device, projection)
-        self.geo, self.y = geo, y
-        if self.fused:
-            self._arrays = tuple(a.contiguous().numpy() for a in
-                                 (geo.wi, geo.h, geo.wo, geo.led_factor, geo.spec_factor))
-            self._y = y.contiguous().numpy()
-            self.rows = np.arange(len(geo), dtype=np.int64)
-
-    def __len__(self) -> int:
-        return int(self.rows.shape[0]) if self.fused else len(self.geo)
+        self.geo, self.y, self.projection = geo, y, projection
 
     def keep(self, idx: torch.Tensor) -> None:
         """Narrow the working set to its entries ``idx``."""
-        if self.fused:
-            self.rows = self.rows[idx.numpy()]
-        else:
-            self.geo, self.y = self.geo.select(idx), self.y[idx]
+        self.geo, self.y = self.geo.select(idx), self.y[idx]
 
     def trial(self, frame: torch.Tensor, alpha_x: torch.Tensor, alpha_y: torch.Tensor
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """ρd, ρs (exact NNLS) and the squared residual at the given frames and roughness."""
-        if not self.fused:
-            terms = project(evaluate(self.geo, frame, alpha_x, alpha_y), self.projection)
-            return solve_albedo(terms, self.y)
-        n, dt = len(self), frame.dtype
-        out = np.empty((n, 6))
-        # parameters in float64 (as in the compiled LM): one compiled variant per geometry dtype
-        f, ax, ay = (t.to(torch.float64).contiguous().numpy() for t in (frame, alpha_x, alpha_y))
-
-        def run(sl: slice) -> None:
-            kernels.trial_gram_kernel(self.rows[sl], *self._arrays, f[sl], ax[sl], ay[sl], self._y, out[sl])
-
-        kernels.parallel_points(run, n, torch.get_num_threads())
-        a, b, c, p, q, yy = torch.from_numpy(out).unbind(1)
-        rd, rs = nnls2(a, b, c, p, q)
-        # from the float64 Gram entries: exact enough to rank trials at the noise-free optimum
-        cost = yy - 2.0 * (rd * p + rs * q) + rd * rd * a + 2.0 * rd * rs * b + rs * rs * c
-        return rd.to(dt), rs.to(dt), torch.clamp(cost, min=0).to(dt)
+        return solve_albedo(project(evaluate(self.geo, frame, alpha_x, alpha_y), self.projection), self.y)
 
     def normal_equations(self, sub: torch.Tensor | None, frame: torch.Tensor, alpha_x: torch.Tensor,
                          alpha_y: torch.Tensor, rho_d: torch.Tensor, rho_s: torch.Tensor
                          ) -> tuple[torch.Tensor, torch.Tensor]:
         """JᵀJ (n, 7, 7) and Jᵀr (n, 7) for the working-set entries ``sub`` (None: all)."""
-        if not self.fused:
-            geo = self.geo if sub is None else self.geo.select(sub)
-            y = self.y if sub is None else self.y[sub]
-            terms = project(evaluate(geo, frame, alpha_x, alpha_y, rho_d, rho_s), self.projection)
-            assert terms.jac is not None
-            r = rho_d.unsqueeze(-1) * terms.md + rho_s.unsqueeze(-1) * terms.ms - y
-            jac = terms.jac
-            return torch.bmm(jac, jac.transpose(1, 2)), torch.bmm(jac, r.unsqueeze(-1)).squeeze(-1)
-        rows = self.rows if sub is None else self.rows[sub.numpy()]
-        n, dt = rows.shape[0], frame.dtype
-        jtj, g = np.empty((n, 7, 7)), np.empty((n, 7))
-        f, ax, ay, rd, rs = (t.to(torch.float64).contiguous().numpy()
-                             for t in (frame, alpha_x, alpha_y, rho_d, rho_s))
-
-        def run(sl: slice) -> None:
-            kernels.normal_equations_kernel(rows[sl], *self._arrays, f[sl], ax[sl], ay[sl], rd[sl], rs[sl],
-                                            self._y, jtj[sl], g[sl])
-
-        kernels.parallel_points(run, n, torch.get_num_threads())
-        return torch.from_numpy(jtj).to(dt), torch.from_numpy(g).to(dt)
+        geo = self.geo if sub is None else self.geo.select(sub)
+        y = self.y if sub is None else self.y[sub]
+        terms = project(evaluate(geo, frame, alpha_x, alpha_y, rho_d, rho_s), self.projection)
+        assert terms.jac is not None
+        jac = terms.jac
+        r = rho_d.unsqueeze(-1) * terms.md + rho_s.unsqueeze(-1) * terms.ms - y
+        return torch.bmm(jac, jac.transpose(1, 2)), torch.bmm(jac, r.unsqueeze(-1)).squeeze(-1)
