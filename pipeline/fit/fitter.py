@@ -1,10 +1,11 @@
 """fit_lumitexels: anisotropic GGX and a local frame for every lumitexel (Sec. 7 of the paper).
 
-Grey channel first (mean of R, G, B for colour input): robust start, then batched
-Levenberg–Marquardt over the frame, αx, αy, ρd, ρs. Then, with frame and roughness fixed,
+Grey channel first (mean of R, G, B for colour input): robust start, then
+Levenberg–Marquardt over the frame, αx, αy, ρd, ρs (compiled per point on the CPU,
+batched in torch elsewhere: pipeline.fit.lm). Then, with frame and roughness fixed,
 ρd and ρs per colour channel by NNLS. Points go through in chunks of bounded size, each
 chunk entirely on ``device``; ``progress(done, total)`` is called after every chunk and
-``cancel()`` is polled between LM iterations.
+``cancel()`` is polled inside LM (see pipeline.fit.lm).
 """
 
 from __future__ import annotations

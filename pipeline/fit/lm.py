@@ -26,8 +26,9 @@ from pipeline.fit.problem import PointProblems, trial_costs, uses_kernels
 
 # shrink the working set once this share of it is still active (copying costs ~4 model ops)
 COMPACT_BELOW = 0.85
-# points per block of the compiled loop: cancel() is polled between blocks (~0.1-0.5 s)
-COMPILED_BLOCK = 512
+# points x LEDs per block of the compiled loop; cancel() is polled between blocks, which
+# take at most ~0.3 s (40 iterations at ~15 ns per LED and iteration)
+COMPILED_BLOCK_ELEMENTS = 1 << 19
 
 
 @dataclass(frozen=True)
@@ -200,10 +201,11 @@ def _compiled(geo: PointGeometry, y: torch.Tensor, state: LmState, settings: LmS
                         state.converged.unsqueeze(1).to(torch.float64)], dim=1).contiguous().numpy().copy()
     idx = np.arange(n, dtype=np.int64)
     threads = torch.get_num_threads()
-    for start in range(0, n, COMPILED_BLOCK):
+    step = max(16, COMPILED_BLOCK_ELEMENTS // max(1, yn.shape[1]))
+    for start in range(0, n, step):
         if cancel is not None and cancel():
             raise CancelledError("fitting cancelled")
-        block = slice(start, min(n, start + COMPILED_BLOCK))
+        block = slice(start, min(n, start + step))
 
         def run(part: slice, block: slice = block) -> None:
             lm_kernel.lm_points(idx[block][part], *arrays, yn, s, frames[block][part], states[block][part])
