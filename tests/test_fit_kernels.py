@@ -13,7 +13,8 @@ from pipeline.fit import fit_lumitexels, kernels
 from pipeline.fit.lm import LmSettings, LmState, initial_state, levenberg_marquardt
 from pipeline.fit.model import evaluate, point_geometry
 from pipeline.fit.nnls import gram
-from pipeline.fit.problem import trial_costs, uses_kernels
+from pipeline.fit.problem import project, trial_costs, uses_kernels
+from pipeline.fit.refine import refine_with_measurements
 from pipeline.fit.start import frame_from, ranked_starts
 from pipeline.fit.synthetic import synthetic_set
 from pipeline.lumitexel import RigTensors
@@ -46,8 +47,8 @@ def test_trial_gram_matches_torch_model(gt_rig, dtype: torch.dtype) -> None:
     ref = torch.stack([a, b, c, pp, q, (y.double() ** 2).sum(-1)], dim=-1).numpy()
     out = np.empty((40, 6))
     arrays = [t.numpy() for t in (geo.wi, geo.h, geo.wo, geo.led_factor, geo.spec_factor)]
-    kernels.trial_gram_kernel(np.arange(40), *arrays, frame.numpy(), p.alpha_x.numpy(),
-                              p.alpha_y.numpy(), y.numpy(), out)
+    kernels.trial_gram_kernel(np.arange(40), *arrays, frame.double().numpy(), p.alpha_x.double().numpy(),
+                              p.alpha_y.double().numpy(), y.numpy(), np.zeros((0, 0)), out)
     tol = 1e-5 if dtype == torch.float32 else 1e-10
     scale = np.abs(ref).max(axis=0)
     assert np.all(np.abs(out - ref) <= tol * scale), np.abs(out - ref).max(axis=0) / scale
@@ -75,10 +76,10 @@ def test_normal_equations_match_torch_jacobian(gt_rig, dtype: torch.dtype) -> No
 
 def test_trial_costs_match_the_torch_path(gt_rig, monkeypatch: pytest.MonkeyPatch) -> None:
     geo, frame, p, y = _problem(gt_rig, 64, torch.float64, seed=2)
-    assert uses_kernels(y.device, None)
+    assert uses_kernels(y.device)
     fused = trial_costs(geo, y, frame, p.alpha_x, p.alpha_y)
     monkeypatch.setenv("LUMISTAGE_FIT_KERNELS", "0")
-    assert not uses_kernels(y.device, None)
+    assert not uses_kernels(y.device)
     ref = trial_costs(geo, y, frame, p.alpha_x, p.alpha_y)
     for ours, theirs in zip(fused, ref, strict=True):
         assert torch.allclose(ours, theirs, rtol=1e-9, atol=1e-12 * float(theirs.abs().max()))
@@ -179,3 +180,53 @@ def test_warm_up_compiles_every_kernel_for_float32() -> None:
     assert warm_up() > 0
     for kernel in (kernels.point_geometry_kernel, kernels.trial_gram_kernel, lm_kernel.lm_points):
         assert any("float32" in str(sig) for sig in kernel.signatures), kernel
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_projected_kernels_match_torch(mini_rig, dtype: torch.dtype) -> None:
+    """Measurements W m (the refinement's residual): the kernels sum into W's rows."""
+    geo, frame, p, _ = _problem(mini_rig, 30, dtype, seed=9)
+    gen = torch.Generator().manual_seed(10)
+    w = torch.rand(16, mini_rig.num_leds, generator=gen, dtype=dtype)
+    b = torch.rand(30, 16, generator=gen, dtype=dtype)
+    terms = project(evaluate(geo, frame, p.alpha_x, p.alpha_y, p.rho_d, p.rho_s), w)
+    a, bb, c, pp, q = gram(terms.md.double(), terms.ms.double(), b.double())
+    ref = torch.stack([a, bb, c, pp, q, (b.double() ** 2).sum(-1)], dim=-1).numpy()
+    jac = terms.jac.double()
+    r = (p.rho_d[:, None] * terms.md + p.rho_s[:, None] * terms.ms - b).double()
+    ref_jtj = torch.bmm(jac, jac.transpose(1, 2)).numpy()
+    ref_g = torch.bmm(jac, r.unsqueeze(-1)).squeeze(-1).numpy()
+    arrays = [t.numpy() for t in (geo.wi, geo.h, geo.wo, geo.led_factor, geo.spec_factor)]
+    params = [t.double().numpy() for t in (frame, p.alpha_x, p.alpha_y, p.rho_d, p.rho_s)]
+    pt = w.t().double().contiguous().numpy()
+    tol = 3e-5 if dtype == torch.float32 else 1e-10
+    out, jtj, g = np.empty(6), np.empty((7, 7)), np.empty(7)
+    for i in range(30):
+        kernels.point_gram_projected(i, *arrays, b.numpy(), pt, *(a_[i] for a_ in params[:3]), out)
+        assert np.all(np.abs(out - ref[i]) <= tol * np.abs(ref).max(axis=0)), i
+        kernels.point_normal_equations_projected(i, *arrays, b.numpy(), pt, *(a_[i] for a_ in params), jtj, g)
+        scale = np.abs(ref_jtj[i]).max() + 1e-300
+        assert np.abs(jtj - ref_jtj[i]).max() <= tol * scale, i
+        assert np.abs(g - ref_g[i]).max() <= tol * max(np.abs(ref_g[i]).max(), np.sqrt(scale) * 1e-3), i
+
+
+def test_refinement_agrees_with_and_without_kernels(mini_rig, monkeypatch: pytest.MonkeyPatch) -> None:
+    data = synthetic_set(mini_rig, 90, seed=12)
+    keep = np.nonzero(data.visible)[0][:50]
+    lum, pos = data.lumitexels[keep], data.positions[keep]
+    gen = torch.Generator().manual_seed(13)
+    w = torch.rand(16, mini_rig.num_leds, generator=gen)
+    meas = torch.as_tensor(lum) @ w.t()
+    noisy = meas * (1 + 0.01 * torch.randn(meas.shape, generator=gen))
+    rgb = noisy.unsqueeze(1).expand(-1, 3, -1).numpy()
+    start = fit_lumitexels(mini_rig, lum * (1 + 0.05 * np.sin(np.arange(lum.shape[1]))), pos)
+    fused = refine_with_measurements(mini_rig, start, rgb, w, pos)
+    monkeypatch.setenv("LUMISTAGE_FIT_KERNELS", "0")
+    plain = refine_with_measurements(mini_rig, start, rgb, w, pos)
+    assert np.all(np.isfinite(fused.residual))
+    # both stop at the noise level from the same starts: residuals agree, and beat the start's
+    assert np.median(fused.residual) <= 1.1 * np.median(plain.residual)
+    assert np.median(fused.residual) <= 0.012  # the measurements' 1 % noise
+    assert np.mean(fused.iterations - start.iterations) > 1  # it did refine
+    cos = np.clip(np.sum(fused.normal * plain.normal, axis=1), -1, 1)
+    assert np.median(np.degrees(np.arccos(cos))) < 0.5

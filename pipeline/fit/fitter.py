@@ -360,7 +360,7 @@ def fit_lumitexels(
     sub = coarse_leds(rig)
     coarse = None if sub is None else torch.as_tensor(sub, device=device)
     n = int(lum.shape[0])
-    fused = uses_kernels(torch.device(device), None)
+    fused = uses_kernels(torch.device(device))
     step = max(16, (FUSED_CHUNK_ELEMENTS if fused else CHUNK_ELEMENTS) // rig.num_leds)
     parts = []
     for start in range(0, n, step):

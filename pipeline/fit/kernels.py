@@ -13,6 +13,10 @@ the same model, LED by LED in registers, and return only the per-point reduction
   (called per point by the compiled LM loop, :mod:`pipeline.fit.lm_kernel`).
 - :func:`point_geometry_kernel`: ``model.point_geometry`` in one pass.
 
+Each has a ``_projected`` variant for residuals of linear measurements W m (the
+refinement against the photographs, pipeline.fit.refine): the per-LED terms are summed
+into W's k rows on the fly.
+
 Reductions are accumulated in float64 whatever the input precision, so the cost of a
 float32 fit is still resolved at the noise-free optimum. Kernels release the GIL;
 :func:`parallel_points` splits the points over threads. The formulas are those of
@@ -36,16 +40,20 @@ except ImportError:  # pragma: no cover - numba is a dependency; this guards bro
     numba = None
 
 
-def njit(fn: Callable[..., object]) -> Callable[..., object]:
+def njit(fn: Callable[..., object] | None = None, *, inline: bool = False) -> Callable[..., object]:
     """Compile ``fn`` with numba when it is first called (GIL released); as is without numba.
 
     Compiled code is cached on disk (numba's cache, next to the source or in the user's
     cache folder), so only the first fit on a machine pays the ~20 s of compiling; where
     no cache location exists (a frozen app without sources) every process compiles.
     """
+    if fn is None:  # used as @njit(inline=True)
+        return lambda f: njit(f, inline=inline)
     if numba is None:  # pragma: no cover
         return fn
-    options = {"nogil": True, "fastmath": True, "error_model": "numpy"}
+    # inline: per-LED helpers, merged into their callers' loops (a call per LED is 10x slower)
+    options = {"nogil": True, "fastmath": True, "error_model": "numpy",
+               "inline": "always" if inline else "never"}
     try:
         return numba.njit(cache=True, **options)(fn)
     except RuntimeError:  # pragma: no cover - "no locator available": no cache, still compiled
@@ -60,131 +68,169 @@ def available() -> bool:
     return numba is not None and os.environ.get("LUMISTAGE_FIT_KERNELS", "1") != "0"
 
 
+@njit(inline=True)
+def _point_setup(i, wo, f, ax, ay):  # pragma: no cover
+    """Per point: whether the view is above the surface, D's and G1(ωo)'s factor
+    G1(ωo) / (4 cos θo π αx αy), and the ωo parts of ∂ln(spec)/∂(ω_t, ω_b, ω_n, ln αx, ln αy)."""
+    ox = f[0, 0] * wo[i, 0] + f[0, 1] * wo[i, 1] + f[0, 2] * wo[i, 2]
+    oy = f[1, 0] * wo[i, 0] + f[1, 1] * wo[i, 1] + f[1, 2] * wo[i, 2]
+    oz = f[2, 0] * wo[i, 0] + f[2, 1] * wo[i, 1] + f[2, 2] * wo[i, 2]
+    if oz <= 0:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    ax2, ay2 = ax * ax, ay * ay
+    woz2 = max(oz * oz, _EPS)
+    a2o = (ax2 * ox * ox + ay2 * oy * oy) / woz2
+    sqo = math.sqrt(1.0 + a2o)
+    g1o = 2.0 / (1.0 + sqo)
+    go = -1.0 / (sqo * (1.0 + sqo))  # 2 ∂ln G1/∂a² at ωo
+    point = g1o / (4.0 * max(oz, _EPS) * math.pi * ax * ay)
+    dpo_x = go * oy / oz * (ay2 + a2o) + oy / oz
+    dpo_y = -go * ox / oz * (ax2 + a2o) - ox / oz
+    dpo_z = go * ox * oy * (ax2 - ay2) / woz2
+    dpo_ax = go * ax2 * ox * ox / woz2 - 1.0
+    dpo_ay = go * ay2 * oy * oy / woz2 - 1.0
+    return True, point, dpo_x, dpo_y, dpo_z, dpo_ax, dpo_ay
+
+
+@njit(inline=True)
+def _led_model(i, j, wi, h, led_factor, spec_factor, f9, ax2, ay2, point):  # pragma: no cover
+    """Md, Ms of point i under LED j (0 where the LED is below the point's horizon);
+    f9 = the frame's rows t, b, n as 9 scalars."""
+    t0, t1, t2, b0, b1, b2, n0, n1, n2 = f9
+    wz = n0 * wi[i, 0, j] + n1 * wi[i, 1, j] + n2 * wi[i, 2, j]
+    if wz <= 0:
+        return 0.0, 0.0
+    wx = t0 * wi[i, 0, j] + t1 * wi[i, 1, j] + t2 * wi[i, 2, j]
+    wy = b0 * wi[i, 0, j] + b1 * wi[i, 1, j] + b2 * wi[i, 2, j]
+    hx = t0 * h[i, 0, j] + t1 * h[i, 1, j] + t2 * h[i, 2, j]
+    hy = b0 * h[i, 0, j] + b1 * h[i, 1, j] + b2 * h[i, 2, j]
+    hz = n0 * h[i, 0, j] + n1 * h[i, 1, j] + n2 * h[i, 2, j]
+    s = hx * hx / ax2 + hy * hy / ay2 + hz * hz
+    wzc = max(wz, 1e-6)
+    a2i = (ax2 * wx * wx + ay2 * wy * wy) / (wzc * wzc)
+    g1i = 2.0 / (1.0 + math.sqrt(1.0 + a2i))
+    return led_factor[i, j] * wz * _INV_PI, spec_factor[i, j] * g1i / (s * s) * point
+
+
+@njit(inline=True)
+def _led_jacobian(i, j, wi, h, led_factor, spec_factor, f9, ax2, ay2, rd, rs, point, dpo
+                  ):  # pragma: no cover
+    """Md, Ms and ∂(ρd Md + ρs Ms)/∂(ω_t, ω_b, ω_n, ln αx, ln αy) of point i under LED j
+    (model.evaluate's formulas; ∂/∂ρd, ∂/∂ρs are Md, Ms); dpo: _point_setup's ωo parts."""
+    t0, t1, t2, b0, b1, b2, n0, n1, n2 = f9
+    dpo_x, dpo_y, dpo_z, dpo_ax, dpo_ay = dpo
+    wz = n0 * wi[i, 0, j] + n1 * wi[i, 1, j] + n2 * wi[i, 2, j]
+    if wz <= 0:
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    wx = t0 * wi[i, 0, j] + t1 * wi[i, 1, j] + t2 * wi[i, 2, j]
+    wy = b0 * wi[i, 0, j] + b1 * wi[i, 1, j] + b2 * wi[i, 2, j]
+    hx = t0 * h[i, 0, j] + t1 * h[i, 1, j] + t2 * h[i, 2, j]
+    hy = b0 * h[i, 0, j] + b1 * h[i, 1, j] + b2 * h[i, 2, j]
+    hz = n0 * h[i, 0, j] + n1 * h[i, 1, j] + n2 * h[i, 2, j]
+    inv_ax2, inv_ay2 = 1.0 / ax2, 1.0 / ay2
+    lf = led_factor[i, j]
+    md = lf * wz * _INV_PI
+    inv_s = 1.0 / (hx * hx * inv_ax2 + hy * hy * inv_ay2 + hz * hz)
+    wzc = max(wz, 1e-6)
+    inv_wz2 = 1.0 / (wzc * wzc)
+    a2i = (ax2 * wx * wx + ay2 * wy * wy) * inv_wz2
+    sqi = math.sqrt(1.0 + a2i)
+    ms = spec_factor[i, j] * 2.0 / (1.0 + sqi) * (inv_s * inv_s) * point
+    u = 4.0 * inv_s
+    gi = -1.0 / (sqi * (1.0 + sqi))
+    gw = gi / wzc
+    giw = gi * inv_wz2
+    spec = ms * rs
+    diff = lf * rd * _INV_PI
+    j0 = spec * (u * hy * hz * (1.0 - inv_ay2) + gw * wy * (ay2 + a2i) + dpo_x) - diff * wy
+    j1 = spec * (u * hx * hz * (inv_ax2 - 1.0) - gw * wx * (ax2 + a2i) + dpo_y) + diff * wx
+    j2 = spec * (u * hx * hy * (inv_ay2 - inv_ax2) + gi * wx * wy * (ax2 - ay2) * inv_wz2 + dpo_z)
+    j3 = spec * (u * hx * hx * inv_ax2 + giw * ax2 * wx * wx + dpo_ax)
+    j4 = spec * (u * hy * hy * inv_ay2 + giw * ay2 * wy * wy + dpo_ay)
+    return md, ms, j0, j1, j2, j3, j4
+
+
+@njit(inline=True)
+def _frame9(f):  # pragma: no cover
+    return f[0, 0], f[0, 1], f[0, 2], f[1, 0], f[1, 1], f[1, 2], f[2, 0], f[2, 1], f[2, 2]
+
+
 @njit
 def point_gram(i, wi, h, wo, led_factor, spec_factor, y, f, ax, ay, out):  # pragma: no cover
     """out = (Md·Md, Md·Ms, Ms·Ms, Md·y, Ms·y, y·y) of point i at frame f (3, 3) (float64)."""
-    c = wi.shape[2]
-    t0, t1, t2 = f[0, 0], f[0, 1], f[0, 2]
-    b0, b1, b2 = f[1, 0], f[1, 1], f[1, 2]
-    n0, n1, n2 = f[2, 0], f[2, 1], f[2, 2]
-    ox = t0 * wo[i, 0] + t1 * wo[i, 1] + t2 * wo[i, 2]
-    oy = b0 * wo[i, 0] + b1 * wo[i, 1] + b2 * wo[i, 2]
-    oz = n0 * wo[i, 0] + n1 * wo[i, 1] + n2 * wo[i, 2]
-    ax2, ay2 = ax * ax, ay * ay
-    inv_ax2, inv_ay2 = 1.0 / ax2, 1.0 / ay2
+    visible, point = _point_setup(i, wo, f, ax, ay)[:2]
+    f9, ax2, ay2 = _frame9(f), ax * ax, ay * ay
     saa = sab = sbb = say = sby = syy = 0.0
-    if oz > 0:
-        woz2 = max(oz * oz, _EPS)
-        a2o = (ax2 * ox * ox + ay2 * oy * oy) / woz2
-        g1o = 2.0 / (1.0 + math.sqrt(1.0 + a2o))
-        point = g1o / (4.0 * max(oz, _EPS) * math.pi * ax * ay)
-        for j in range(c):
-            wz = n0 * wi[i, 0, j] + n1 * wi[i, 1, j] + n2 * wi[i, 2, j]
-            yj = y[i, j]
-            md = 0.0
-            ms = 0.0
-            if wz > 0:
-                wx = t0 * wi[i, 0, j] + t1 * wi[i, 1, j] + t2 * wi[i, 2, j]
-                wy = b0 * wi[i, 0, j] + b1 * wi[i, 1, j] + b2 * wi[i, 2, j]
-                hx = t0 * h[i, 0, j] + t1 * h[i, 1, j] + t2 * h[i, 2, j]
-                hy = b0 * h[i, 0, j] + b1 * h[i, 1, j] + b2 * h[i, 2, j]
-                hz = n0 * h[i, 0, j] + n1 * h[i, 1, j] + n2 * h[i, 2, j]
-                md = led_factor[i, j] * wz * _INV_PI
-                s = hx * hx * inv_ax2 + hy * hy * inv_ay2 + hz * hz
-                wzc = max(wz, 1e-6)
-                a2i = (ax2 * wx * wx + ay2 * wy * wy) / (wzc * wzc)
-                g1i = 2.0 / (1.0 + math.sqrt(1.0 + a2i))
-                ms = spec_factor[i, j] * g1i / (s * s) * point
+    for j in range(wi.shape[2]):
+        yj = y[i, j]
+        syy += yj * yj
+        if visible:
+            md, ms = _led_model(i, j, wi, h, led_factor, spec_factor, f9, ax2, ay2, point)
             saa += md * md
             sab += md * ms
             sbb += ms * ms
             say += md * yj
             sby += ms * yj
-            syy += yj * yj
-    else:
-        for j in range(c):
-            syy += y[i, j] * y[i, j]
     out[0], out[1], out[2], out[3], out[4], out[5] = saa, sab, sbb, say, sby, syy
 
 
 @njit
-def trial_gram_kernel(idx, wi, h, wo, led_factor, spec_factor, frame, ax, ay, y, out):  # pragma: no cover
-    """out[k] = point_gram of point idx[k] at frame[k], ax[k], ay[k]."""
-    for k in range(idx.shape[0]):
-        point_gram(idx[k], wi, h, wo, led_factor, spec_factor, y, frame[k], ax[k], ay[k], out[k])
+def point_gram_projected(i, wi, h, wo, led_factor, spec_factor, y, pt, f, ax, ay, out):  # pragma: no cover
+    """point_gram of the measurements W m: bases W Md, W Ms with pt = Wᵀ (c, k), y (N, k)."""
+    k = pt.shape[1]
+    pd, ps = np.zeros(k), np.zeros(k)
+    visible, point = _point_setup(i, wo, f, ax, ay)[:2]
+    f9, ax2, ay2 = _frame9(f), ax * ax, ay * ay
+    if visible:
+        for j in range(wi.shape[2]):
+            md, ms = _led_model(i, j, wi, h, led_factor, spec_factor, f9, ax2, ay2, point)
+            if md != 0.0 or ms != 0.0:
+                for q in range(k):
+                    pd[q] += pt[j, q] * md
+                    ps[q] += pt[j, q] * ms
+    saa = sab = sbb = say = sby = syy = 0.0
+    for q in range(k):
+        yq = y[i, q]
+        saa += pd[q] * pd[q]
+        sab += pd[q] * ps[q]
+        sbb += ps[q] * ps[q]
+        say += pd[q] * yq
+        sby += ps[q] * yq
+        syy += yq * yq
+    out[0], out[1], out[2], out[3], out[4], out[5] = saa, sab, sbb, say, sby, syy
 
 
 @njit
-def point_normal_equations(i, wi, h, wo, led_factor, spec_factor, y, f, axk, ayk, rd, rs, jtj, g
+def trial_gram_kernel(idx, wi, h, wo, led_factor, spec_factor, frame, ax, ay, y, pt, out):  # pragma: no cover
+    """out[k] = point_gram (or, with pt = Wᵀ of shape (c, k), point_gram_projected) of point
+    idx[k] at frame[k], ax[k], ay[k]; pt of shape (0, 0) means no projection."""
+    for k in range(idx.shape[0]):
+        if pt.shape[0] > 0:
+            point_gram_projected(idx[k], wi, h, wo, led_factor, spec_factor, y, pt, frame[k], ax[k], ay[k],
+                                 out[k])
+        else:
+            point_gram(idx[k], wi, h, wo, led_factor, spec_factor, y, frame[k], ax[k], ay[k], out[k])
+
+
+@njit
+def point_normal_equations(i, wi, h, wo, led_factor, spec_factor, y, f, ax, ay, rd, rs, jtj, g
                            ):  # pragma: no cover
     """jtj = JᵀJ (7, 7), g = Jᵀr (7) of point i over (ω_t, ω_b, ω_n, ln αx, ln αy, ρd, ρs)."""
-    c = wi.shape[2]
-    acc = np.zeros(35)
-    jr = np.zeros(7)
-    t0, t1, t2 = f[0, 0], f[0, 1], f[0, 2]
-    b0, b1, b2 = f[1, 0], f[1, 1], f[1, 2]
-    n0, n1, n2 = f[2, 0], f[2, 1], f[2, 2]
-    ox = t0 * wo[i, 0] + t1 * wo[i, 1] + t2 * wo[i, 2]
-    oy = b0 * wo[i, 0] + b1 * wo[i, 1] + b2 * wo[i, 2]
-    oz = n0 * wo[i, 0] + n1 * wo[i, 1] + n2 * wo[i, 2]
-    if oz > 0:
-        ax2, ay2 = axk * axk, ayk * ayk
-        inv_ax2, inv_ay2 = 1.0 / ax2, 1.0 / ay2
-        woz2 = max(oz * oz, _EPS)
-        a2o = (ax2 * ox * ox + ay2 * oy * oy) / woz2
-        sqo = math.sqrt(1.0 + a2o)
-        g1o = 2.0 / (1.0 + sqo)
-        go = -1.0 / (sqo * (1.0 + sqo))  # 2 ∂ln G1/∂a² at ωo
-        point = g1o / (4.0 * max(oz, _EPS) * math.pi * axk * ayk)
-        # per-point parts of ∂ln(spec)/∂(ω, ln α) from G1(ωo) / cos θo
-        dpo_x = go * oy / oz * (ay2 + a2o) + oy / oz
-        dpo_y = -go * ox / oz * (ax2 + a2o) - ox / oz
-        dpo_z = go * ox * oy * (ax2 - ay2) / woz2
-        dpo_ax = go * ax2 * ox * ox / woz2 - 1.0
-        dpo_ay = go * ay2 * oy * oy / woz2 - 1.0
-        s00 = s01 = s02 = s03 = s04 = s05 = s06 = 0.0
-        s11 = s12 = s13 = s14 = s15 = s16 = 0.0
-        s22 = s23 = s24 = s25 = s26 = 0.0
-        s33 = s34 = s35 = s36 = 0.0
-        s44 = s45 = s46 = 0.0
-        s55 = s56 = 0.0
-        s66 = 0.0
-        r0 = r1 = r2 = r3 = r4 = r5 = r6 = 0.0
-        for j in range(c):
-            wz = n0 * wi[i, 0, j] + n1 * wi[i, 1, j] + n2 * wi[i, 2, j]
-            res = -y[i, j]
-            j0 = j1 = j2 = j3 = j4 = j5 = j6 = 0.0
-            if wz > 0:
-                wx = t0 * wi[i, 0, j] + t1 * wi[i, 1, j] + t2 * wi[i, 2, j]
-                wy = b0 * wi[i, 0, j] + b1 * wi[i, 1, j] + b2 * wi[i, 2, j]
-                hx = t0 * h[i, 0, j] + t1 * h[i, 1, j] + t2 * h[i, 2, j]
-                hy = b0 * h[i, 0, j] + b1 * h[i, 1, j] + b2 * h[i, 2, j]
-                hz = n0 * h[i, 0, j] + n1 * h[i, 1, j] + n2 * h[i, 2, j]
-                lf = led_factor[i, j]
-                md = lf * wz * _INV_PI
-                s = hx * hx * inv_ax2 + hy * hy * inv_ay2 + hz * hz
-                inv_s = 1.0 / s
-                wzc = max(wz, 1e-6)
-                inv_wz2 = 1.0 / (wzc * wzc)
-                a2i = (ax2 * wx * wx + ay2 * wy * wy) * inv_wz2
-                sqi = math.sqrt(1.0 + a2i)
-                g1i = 2.0 / (1.0 + sqi)
-                ms = spec_factor[i, j] * g1i * (inv_s * inv_s) * point
-                res += rd * md + rs * ms
-                u = 4.0 * inv_s
-                gi = -1.0 / (sqi * (1.0 + sqi))
-                gw = gi / wzc
-                spec = ms * rs
-                diff = lf * rd * _INV_PI
-                j0 = spec * (u * hy * hz * (1.0 - inv_ay2) + gw * wy * (ay2 + a2i) + dpo_x) - diff * wy
-                j1 = spec * (u * hx * hz * (inv_ax2 - 1.0) - gw * wx * (ax2 + a2i) + dpo_y) + diff * wx
-                j2 = spec * (u * hx * hy * (inv_ay2 - inv_ax2) + gi * wx * wy * (ax2 - ay2) * inv_wz2
-                             + dpo_z)
-                giw = gi * inv_wz2
-                j3 = spec * (u * hx * hx * inv_ax2 + giw * ax2 * wx * wx + dpo_ax)
-                j4 = spec * (u * hy * hy * inv_ay2 + giw * ay2 * wy * wy + dpo_ay)
-                j5 = md
-                j6 = ms
+    visible, point, dx, dy, dz, dax, day = _point_setup(i, wo, f, ax, ay)
+    f9, ax2, ay2, dpo = _frame9(f), ax * ax, ay * ay, (dx, dy, dz, dax, day)
+    s00 = s01 = s02 = s03 = s04 = s05 = s06 = 0.0
+    s11 = s12 = s13 = s14 = s15 = s16 = 0.0
+    s22 = s23 = s24 = s25 = s26 = 0.0
+    s33 = s34 = s35 = s36 = 0.0
+    s44 = s45 = s46 = 0.0
+    s55 = s56 = 0.0
+    s66 = 0.0
+    r0 = r1 = r2 = r3 = r4 = r5 = r6 = 0.0
+    if visible:
+        for j in range(wi.shape[2]):
+            j5, j6, j0, j1, j2, j3, j4 = _led_jacobian(i, j, wi, h, led_factor, spec_factor, f9, ax2, ay2,
+                                                       rd, rs, point, dpo)
+            res = rd * j5 + rs * j6 - y[i, j]
             s00 += j0 * j0
             s01 += j0 * j1
             s02 += j0 * j2
@@ -220,21 +266,54 @@ def point_normal_equations(i, wi, h, wo, led_factor, spec_factor, y, f, axk, ayk
             r4 += j4 * res
             r5 += j5 * res
             r6 += j6 * res
-        acc[0], acc[1], acc[2], acc[3], acc[4], acc[5], acc[6] = s00, s01, s02, s03, s04, s05, s06
-        acc[7], acc[8], acc[9], acc[10], acc[11], acc[12] = s11, s12, s13, s14, s15, s16
-        acc[13], acc[14], acc[15], acc[16], acc[17] = s22, s23, s24, s25, s26
-        acc[18], acc[19], acc[20], acc[21] = s33, s34, s35, s36
-        acc[22], acc[23], acc[24] = s44, s45, s46
-        acc[25], acc[26] = s55, s56
-        acc[27] = s66
-        jr[0], jr[1], jr[2], jr[3], jr[4], jr[5], jr[6] = r0, r1, r2, r3, r4, r5, r6
+    upper = (s00, s01, s02, s03, s04, s05, s06, s11, s12, s13, s14, s15, s16, s22, s23, s24, s25, s26,
+             s33, s34, s35, s36, s44, s45, s46, s55, s56, s66)
     q = 0
     for a in range(7):
         for b in range(a, 7):
-            jtj[a, b] = acc[q]
-            jtj[b, a] = acc[q]
+            jtj[a, b] = upper[q]
+            jtj[b, a] = upper[q]
             q += 1
-        g[a] = jr[a]
+    g[0], g[1], g[2], g[3], g[4], g[5], g[6] = r0, r1, r2, r3, r4, r5, r6
+
+
+@njit
+def point_normal_equations_projected(i, wi, h, wo, led_factor, spec_factor, y, pt, f, ax, ay, rd, rs,
+                                     jtj, g):  # pragma: no cover
+    """point_normal_equations of the measurements W m (pt = Wᵀ (c, k), y (N, k)): J = W ∂m."""
+    k = pt.shape[1]
+    pj = np.zeros((7, k))
+    pm = np.zeros(k)
+    visible, point, dx, dy, dz, dax, day = _point_setup(i, wo, f, ax, ay)
+    f9, ax2, ay2, dpo = _frame9(f), ax * ax, ay * ay, (dx, dy, dz, dax, day)
+    if visible:
+        for j in range(wi.shape[2]):
+            e5, e6, e0, e1, e2, e3, e4 = _led_jacobian(i, j, wi, h, led_factor, spec_factor, f9, ax2, ay2,
+                                                       rd, rs, point, dpo)
+            if e5 == 0.0 and e6 == 0.0:
+                continue
+            m = rd * e5 + rs * e6
+            for q in range(k):
+                w = pt[j, q]
+                pm[q] += w * m
+                pj[0, q] += w * e0
+                pj[1, q] += w * e1
+                pj[2, q] += w * e2
+                pj[3, q] += w * e3
+                pj[4, q] += w * e4
+                pj[5, q] += w * e5
+                pj[6, q] += w * e6
+    for a in range(7):
+        acc = 0.0
+        for q in range(k):
+            acc += pj[a, q] * (pm[q] - y[i, q])
+        g[a] = acc
+        for b in range(a, 7):
+            acc = 0.0
+            for q in range(k):
+                acc += pj[a, q] * pj[b, q]
+            jtj[a, b] = acc
+            jtj[b, a] = acc
 
 
 @njit

@@ -22,7 +22,7 @@ from pipeline.errors import CancelledError
 from pipeline.fit import lm_kernel
 from pipeline.fit.kernels import parallel_points
 from pipeline.fit.model import NUM_PARAMS, PointGeometry, rotate_frames
-from pipeline.fit.problem import PointProblems, trial_costs, uses_kernels
+from pipeline.fit.problem import PointProblems, projection_for_kernels, trial_costs, uses_kernels
 
 # shrink the working set once this share of it is still active (copying costs ~4 model ops)
 COMPACT_BELOW = 0.85
@@ -81,12 +81,12 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
 
     ``y`` is (N, c), the lumitexels; with ``projection`` (k, c) it is (N, k), measurements
     ``projection @ lumitexel``, and the fit minimises the residual of those instead.
-    On the CPU without a projection the compiled per-point loop of lm_kernel runs instead.
+    On the CPU the compiled per-point loop of lm_kernel runs instead.
     """
     # a point that fits to (about) the float precision is done
     exact = max((10.0 * torch.finfo(y.dtype).eps) ** 2, settings.good_enough ** 2)
-    if uses_kernels(y.device, projection):
-        return _compiled(geo, y, state, settings, cancel, exact)
+    if uses_kernels(y.device):
+        return _compiled(geo, y, state, settings, cancel, exact, projection)
     n = len(geo)
     dev, dt = y.device, y.dtype
     lo, hi = math.log(settings.alpha_min), math.log(settings.alpha_max)
@@ -182,11 +182,12 @@ def levenberg_marquardt(geo: PointGeometry, y: torch.Tensor, state: LmState,
 
 
 def _compiled(geo: PointGeometry, y: torch.Tensor, state: LmState, settings: LmSettings,
-              cancel: Callable[[], bool] | None, exact: float) -> LmState:
+              cancel: Callable[[], bool] | None, exact: float, projection: torch.Tensor | None) -> LmState:
     """levenberg_marquardt by lm_kernel.lm_points: blocks of points over threads."""
     n = len(geo)
     arrays = tuple(a.contiguous().numpy() for a in (geo.wi, geo.h, geo.wo, geo.led_factor, geo.spec_factor))
     yn = y.contiguous().numpy()
+    pt = projection_for_kernels(projection)
     s = np.zeros(12)
     s[[lm_kernel.LO, lm_kernel.HI]] = math.log(settings.alpha_min), math.log(settings.alpha_max)
     s[lm_kernel.NZ_MIN], s[lm_kernel.MAX_IT] = settings.normal_z_min, settings.max_iterations
@@ -201,14 +202,15 @@ def _compiled(geo: PointGeometry, y: torch.Tensor, state: LmState, settings: LmS
                         state.converged.unsqueeze(1).to(torch.float64)], dim=1).contiguous().numpy().copy()
     idx = np.arange(n, dtype=np.int64)
     threads = torch.get_num_threads()
-    step = max(16, COMPILED_BLOCK_ELEMENTS // max(1, yn.shape[1]))
+    step = max(16, COMPILED_BLOCK_ELEMENTS // max(1, arrays[3].shape[1]))
     for start in range(0, n, step):
         if cancel is not None and cancel():
             raise CancelledError("fitting cancelled")
         block = slice(start, min(n, start + step))
 
         def run(part: slice, block: slice = block) -> None:
-            lm_kernel.lm_points(idx[block][part], *arrays, yn, s, frames[block][part], states[block][part])
+            rows = idx[block][part]
+            lm_kernel.lm_points(rows, *arrays, yn, pt, s, frames[block][part], states[block][part])
 
         parallel_points(run, block.stop - block.start, threads, balance=True)
     dt = y.dtype

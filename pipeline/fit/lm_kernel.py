@@ -16,7 +16,13 @@ import math
 
 import numpy as np
 
-from pipeline.fit.kernels import njit, point_gram, point_normal_equations
+from pipeline.fit.kernels import (
+    njit,
+    point_gram,
+    point_gram_projected,
+    point_normal_equations,
+    point_normal_equations_projected,
+)
 
 # indices into the settings vector handed to the kernel
 LO, HI, NZ_MIN, MAX_IT, FTOL, XTOL, LAM0, LAM_MAX, MAX_ROT, MAX_LA, EXACT, TINY = range(12)
@@ -107,10 +113,13 @@ def rotate_frame(f, wx, wy, wz, out):  # pragma: no cover
 
 
 @njit
-def _trial_cost(i, geo, y, f, ax, ay):  # pragma: no cover
+def _trial_cost(i, geo, y, pt, f, ax, ay):  # pragma: no cover
     """Exact-NNLS albedos and the squared residual of point i at frame f and roughness."""
     gram = np.empty(6)
-    point_gram(i, geo[0], geo[1], geo[2], geo[3], geo[4], y, f, ax, ay, gram)
+    if pt.shape[0] > 0:
+        point_gram_projected(i, geo[0], geo[1], geo[2], geo[3], geo[4], y, pt, f, ax, ay, gram)
+    else:
+        point_gram(i, geo[0], geo[1], geo[2], geo[3], geo[4], y, f, ax, ay, gram)
     rd, rs = nnls2(gram[0], gram[1], gram[2], gram[3], gram[4])
     cost = (gram[5] - 2.0 * (rd * gram[3] + rs * gram[4]) + rd * rd * gram[0]
             + 2.0 * rd * rs * gram[1] + rs * rs * gram[2])
@@ -118,9 +127,10 @@ def _trial_cost(i, geo, y, f, ax, ay):  # pragma: no cover
 
 
 @njit
-def lm_point(i, wi, h, wo, led_factor, spec_factor, y, s, frame, state, yy):  # pragma: no cover
+def lm_point(i, wi, h, wo, led_factor, spec_factor, y, pt, s, frame, state, yy):  # pragma: no cover
     """LM for point i from ``frame`` (3, 3) and ``state`` = [ln αx, ln αy, ρd, ρs, cost,
-    iterations, converged] (both updated in place); ``s``: the settings vector."""
+    iterations, converged] (both updated in place); ``s``: the settings vector; ``pt``:
+    Wᵀ (c, k) to fit measurements y = W m, or shape (0, 0) to fit lumitexels y."""
     geo = (wi, h, wo, led_factor, spec_factor)
     exact = s[EXACT] * yy
     if state[6] > 0 or state[4] <= exact:
@@ -136,8 +146,12 @@ def lm_point(i, wi, h, wo, led_factor, spec_factor, y, s, frame, state, yy):  # 
     for _ in range(int(s[MAX_IT])):
         lax, lay = state[0], state[1]
         if need_jac:
-            point_normal_equations(i, wi, h, wo, led_factor, spec_factor, y, frame, math.exp(lax),
-                                   math.exp(lay), state[2], state[3], jtj, g)
+            if pt.shape[0] > 0:
+                point_normal_equations_projected(i, wi, h, wo, led_factor, spec_factor, y, pt, frame,
+                                                 math.exp(lax), math.exp(lay), state[2], state[3], jtj, g)
+            else:
+                point_normal_equations(i, wi, h, wo, led_factor, spec_factor, y, frame, math.exp(lax),
+                                       math.exp(lay), state[2], state[3], jtj, g)
             need_jac = False
         mean_diag = 0.0
         for r in range(7):
@@ -169,7 +183,7 @@ def lm_point(i, wi, h, wo, led_factor, spec_factor, y, s, frame, state, yy):  # 
         rotate_frame(frame, delta[0] * shrink, delta[1] * shrink, delta[2] * shrink, frame_t)
         lax_t = min(max(lax + min(max(delta[3], -s[MAX_LA]), s[MAX_LA]), s[LO]), s[HI])
         lay_t = min(max(lay + min(max(delta[4], -s[MAX_LA]), s[MAX_LA]), s[LO]), s[HI])
-        rd_t, rs_t, cost_t = _trial_cost(i, geo, y, frame_t, math.exp(lax_t), math.exp(lay_t))
+        rd_t, rs_t, cost_t = _trial_cost(i, geo, y, pt, frame_t, math.exp(lax_t), math.exp(lay_t))
         cost = state[4]
         accept = frame_t[2, 2] >= s[NZ_MIN] and math.isfinite(cost_t) and cost_t < cost
         moved = max(rot, abs(lax_t - lax), abs(lay_t - lay))
@@ -192,11 +206,11 @@ def lm_point(i, wi, h, wo, led_factor, spec_factor, y, s, frame, state, yy):  # 
 
 
 @njit
-def lm_points(idx, wi, h, wo, led_factor, spec_factor, y, s, frames, states):  # pragma: no cover
+def lm_points(idx, wi, h, wo, led_factor, spec_factor, y, pt, s, frames, states):  # pragma: no cover
     """lm_point for points idx[k] with frames[k] and states[k]."""
     for k in range(idx.shape[0]):
         i = idx[k]
         yy = 0.0
         for j in range(y.shape[1]):
             yy += y[i, j] * y[i, j]
-        lm_point(i, wi, h, wo, led_factor, spec_factor, y, s, frames[k], states[k], yy)
+        lm_point(i, wi, h, wo, led_factor, spec_factor, y, pt, s, frames[k], states[k], yy)

@@ -2,11 +2,11 @@
 
 Two things are needed: (1) the exact-NNLS albedos and cost of a trial frame and
 roughness, for starts and LM steps, and (2) the normal equations JᵀJ, Jᵀr at the current
-parameters. On the CPU without a measurement projection, :func:`trial_costs` uses the
-fused kernel of :mod:`pipeline.fit.kernels` and LM runs compiled per point
-(:mod:`pipeline.fit.lm_kernel`); elsewhere (CUDA, a projection, numba missing or
-switched off) :class:`PointProblems` evaluates both with the torch model for the batched
-loop, on compacted copies of its working set.
+parameters. On the CPU, :func:`trial_costs` uses the fused kernels of
+:mod:`pipeline.fit.kernels` and LM runs compiled per point (:mod:`pipeline.fit.lm_kernel`),
+with or without a measurement projection; elsewhere (CUDA, numba missing or switched
+off) :class:`PointProblems` evaluates both with the torch model for the batched loop, on
+compacted copies of its working set.
 """
 
 from __future__ import annotations
@@ -36,27 +36,35 @@ def solve_albedo(terms: Terms, y: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     return rd, rs, torch.sum(r * r, dim=-1)
 
 
-def uses_kernels(device: torch.device, projection: torch.Tensor | None) -> bool:
+def uses_kernels(device: torch.device) -> bool:
     """Whether fits on ``device`` evaluate through the fused kernels."""
-    return projection is None and device.type == "cpu" and kernels.available()
+    return device.type == "cpu" and kernels.available()
+
+
+def projection_for_kernels(projection: torch.Tensor | None) -> np.ndarray:
+    """Wᵀ (c, k) as the kernels take it, float64; shape (0, 0) for no projection."""
+    if projection is None:
+        return np.zeros((0, 0))
+    return projection.t().to(torch.float64).contiguous().numpy()
 
 
 def trial_costs(geo: PointGeometry, y: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
                 alpha_y: torch.Tensor, projection: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """ρd, ρs (exact NNLS) and the squared residual of every point at the given parameters."""
-    if not uses_kernels(y.device, projection):
+    if not uses_kernels(y.device):
         return solve_albedo(project(evaluate(geo, frame, alpha_x, alpha_y), projection), y)
     n, dt = len(geo), frame.dtype
     arrays = tuple(a.contiguous().numpy() for a in (geo.wi, geo.h, geo.wo, geo.led_factor, geo.spec_factor))
     yn = y.contiguous().numpy()
     rows = np.arange(n, dtype=np.int64)
     out = np.empty((n, 6))
+    pt = projection_for_kernels(projection)
     # parameters in float64 (as in the compiled LM): one compiled variant per geometry dtype
     f, ax, ay = (t.to(torch.float64).contiguous().numpy() for t in (frame, alpha_x, alpha_y))
 
     def run(sl: slice) -> None:
-        kernels.trial_gram_kernel(rows[sl], *arrays, f[sl], ax[sl], ay[sl], yn, out[sl])
+        kernels.trial_gram_kernel(rows[sl], *arrays, f[sl], ax[sl], ay[sl], yn, pt, out[sl])
 
     kernels.parallel_points(run, n, torch.get_num_threads())
     a, b, c, p, q, yy = torch.from_numpy(out).unbind(1)
