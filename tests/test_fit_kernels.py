@@ -39,14 +39,24 @@ def _problem(rig, n: int, dtype: torch.dtype, seed: int = 0):
     return geo, frame, p, y
 
 
+def _reference(terms, p, target: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The torch model's Gram entries (N, 6), JᵀJ (N, 7, 7) and Jᵀr (N, 7), float64."""
+    a, b, c, pp, q = gram(terms.md.double(), terms.ms.double(), target.double())
+    grams = torch.stack([a, b, c, pp, q, (target.double() ** 2).sum(-1)], dim=-1).numpy()
+    if terms.jac is None:
+        return grams, np.empty(0), np.empty(0)
+    jac = terms.jac.double()
+    r = (p.rho_d[:, None] * terms.md + p.rho_s[:, None] * terms.ms - target).double()
+    return (grams, torch.bmm(jac, jac.transpose(1, 2)).numpy(),
+            torch.bmm(jac, r.unsqueeze(-1)).squeeze(-1).numpy())
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_trial_gram_matches_torch_model(gt_rig, dtype: torch.dtype) -> None:
     geo, frame, p, y = _problem(gt_rig, 40, dtype)
-    terms = evaluate(geo, frame, p.alpha_x, p.alpha_y)
-    a, b, c, pp, q = gram(terms.md.double(), terms.ms.double(), y.double())
-    ref = torch.stack([a, b, c, pp, q, (y.double() ** 2).sum(-1)], dim=-1).numpy()
+    ref = _reference(evaluate(geo, frame, p.alpha_x, p.alpha_y), p, y)[0]
     out = np.empty((40, 6))
-    arrays = [t.numpy() for t in (geo.wi, geo.h, geo.wo, geo.led_factor, geo.spec_factor)]
+    arrays = geo.kernel_arrays()
     kernels.trial_gram_kernel(np.arange(40), *arrays, frame.double().numpy(), p.alpha_x.double().numpy(),
                               p.alpha_y.double().numpy(), y.numpy(), np.zeros((0, 0)), out)
     tol = 1e-5 if dtype == torch.float32 else 1e-10
@@ -57,12 +67,8 @@ def test_trial_gram_matches_torch_model(gt_rig, dtype: torch.dtype) -> None:
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_normal_equations_match_torch_jacobian(gt_rig, dtype: torch.dtype) -> None:
     geo, frame, p, y = _problem(gt_rig, 40, dtype, seed=1)
-    terms = evaluate(geo, frame, p.alpha_x, p.alpha_y, p.rho_d, p.rho_s)
-    jac = terms.jac.double()
-    r = (p.rho_d[:, None] * terms.md + p.rho_s[:, None] * terms.ms - y).double()
-    ref_jtj = torch.bmm(jac, jac.transpose(1, 2)).numpy()
-    ref_g = torch.bmm(jac, r.unsqueeze(-1)).squeeze(-1).numpy()
-    arrays = [t.numpy() for t in (geo.wi, geo.h, geo.wo, geo.led_factor, geo.spec_factor)]
+    _, ref_jtj, ref_g = _reference(evaluate(geo, frame, p.alpha_x, p.alpha_y, p.rho_d, p.rho_s), p, y)
+    arrays = geo.kernel_arrays()
     params = [t.double().numpy() for t in (frame, p.alpha_x, p.alpha_y, p.rho_d, p.rho_s)]
     tol = 2e-5 if dtype == torch.float32 else 1e-10
     jtj, g = np.empty((7, 7)), np.empty(7)
@@ -190,13 +196,8 @@ def test_projected_kernels_match_torch(mini_rig, dtype: torch.dtype) -> None:
     w = torch.rand(16, mini_rig.num_leds, generator=gen, dtype=dtype)
     b = torch.rand(30, 16, generator=gen, dtype=dtype)
     terms = project(evaluate(geo, frame, p.alpha_x, p.alpha_y, p.rho_d, p.rho_s), w)
-    a, bb, c, pp, q = gram(terms.md.double(), terms.ms.double(), b.double())
-    ref = torch.stack([a, bb, c, pp, q, (b.double() ** 2).sum(-1)], dim=-1).numpy()
-    jac = terms.jac.double()
-    r = (p.rho_d[:, None] * terms.md + p.rho_s[:, None] * terms.ms - b).double()
-    ref_jtj = torch.bmm(jac, jac.transpose(1, 2)).numpy()
-    ref_g = torch.bmm(jac, r.unsqueeze(-1)).squeeze(-1).numpy()
-    arrays = [t.numpy() for t in (geo.wi, geo.h, geo.wo, geo.led_factor, geo.spec_factor)]
+    ref, ref_jtj, ref_g = _reference(terms, p, b)
+    arrays = geo.kernel_arrays()
     params = [t.double().numpy() for t in (frame, p.alpha_x, p.alpha_y, p.rho_d, p.rho_s)]
     pt = w.t().double().contiguous().numpy()
     tol = 3e-5 if dtype == torch.float32 else 1e-10

@@ -156,8 +156,7 @@ def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings
     weight, saturated, invalid = _entry_weights(rgb, saturation)
     rgb = torch.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0) * weight.unsqueeze(1)
     grey = rgb.mean(dim=1)
-    slices = _slices(n_pts, rgb.shape[-1])
-    geo = PointGeometry.concatenate([point_geometry(rig_t, pos[sl], weight[sl]) for sl in slices])
+    geo = point_geometry(rig_t, pos, weight)
     flags = torch.zeros(n_pts, dtype=torch.int64, device=dev)
     flags[saturated] |= int(FitFlags.SATURATED)
     flags[invalid] |= int(FitFlags.INVALID_INPUT)
@@ -189,9 +188,10 @@ def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings
         not_conv[fit_idx] = ~state.converged
         flags[not_conv] |= int(FitFlags.NOT_CONVERGED)
 
+    # the torch model's colour pass in slices: a fused-kernel chunk holds up to 4x more points
     rho_d = torch.empty(n_pts, rgb.shape[1], dtype=dt, device=dev)
     rho_s, residual = torch.empty_like(rho_d), torch.empty(n_pts, dtype=dt, device=dev)
-    for sl in slices:
+    for sl in _slices(n_pts, rgb.shape[-1]):
         part = geo.part(sl)
         terms = evaluate(part, frame[sl], ax[sl], ay[sl])
         rho_d[sl], rho_s[sl], residual[sl] = colour_albedo(terms, rgb[sl])

@@ -201,15 +201,20 @@ def point_gram_projected(i, wi, h, wo, led_factor, spec_factor, y, pt, f, ax, ay
 
 
 @njit
+def gram_of(i, wi, h, wo, led_factor, spec_factor, y, pt, f, ax, ay, out):  # pragma: no cover
+    """point_gram, or with pt = Wᵀ of shape (c, k) point_gram_projected; pt of shape (0, 0)
+    means no projection."""
+    if pt.shape[0] > 0:
+        point_gram_projected(i, wi, h, wo, led_factor, spec_factor, y, pt, f, ax, ay, out)
+    else:
+        point_gram(i, wi, h, wo, led_factor, spec_factor, y, f, ax, ay, out)
+
+
+@njit
 def trial_gram_kernel(idx, wi, h, wo, led_factor, spec_factor, frame, ax, ay, y, pt, out):  # pragma: no cover
-    """out[k] = point_gram (or, with pt = Wᵀ of shape (c, k), point_gram_projected) of point
-    idx[k] at frame[k], ax[k], ay[k]; pt of shape (0, 0) means no projection."""
+    """out[k] = gram_of point idx[k] at frame[k], ax[k], ay[k]."""
     for k in range(idx.shape[0]):
-        if pt.shape[0] > 0:
-            point_gram_projected(idx[k], wi, h, wo, led_factor, spec_factor, y, pt, frame[k], ax[k], ay[k],
-                                 out[k])
-        else:
-            point_gram(idx[k], wi, h, wo, led_factor, spec_factor, y, frame[k], ax[k], ay[k], out[k])
+        gram_of(idx[k], wi, h, wo, led_factor, spec_factor, y, pt, frame[k], ax[k], ay[k], out[k])
 
 
 @njit
@@ -314,6 +319,17 @@ def point_normal_equations_projected(i, wi, h, wo, led_factor, spec_factor, y, p
                 acc += pj[a, q] * pj[b, q]
             jtj[a, b] = acc
             jtj[b, a] = acc
+
+
+@njit
+def normal_equations_of(i, wi, h, wo, led_factor, spec_factor, y, pt, f, ax, ay, rd, rs, jtj, g
+                        ):  # pragma: no cover
+    """point_normal_equations, or point_normal_equations_projected (as gram_of)."""
+    if pt.shape[0] > 0:
+        point_normal_equations_projected(i, wi, h, wo, led_factor, spec_factor, y, pt, f, ax, ay, rd, rs,
+                                         jtj, g)
+    else:
+        point_normal_equations(i, wi, h, wo, led_factor, spec_factor, y, f, ax, ay, rd, rs, jtj, g)
 
 
 @njit

@@ -185,7 +185,7 @@ def _compiled(geo: PointGeometry, y: torch.Tensor, state: LmState, settings: LmS
               cancel: Callable[[], bool] | None, exact: float, projection: torch.Tensor | None) -> LmState:
     """levenberg_marquardt by lm_kernel.lm_points: blocks of points over threads."""
     n = len(geo)
-    arrays = tuple(a.contiguous().numpy() for a in (geo.wi, geo.h, geo.wo, geo.led_factor, geo.spec_factor))
+    arrays = geo.kernel_arrays()
     yn = y.contiguous().numpy()
     pt = projection_for_kernels(projection)
     s = np.zeros(12)

@@ -16,13 +16,7 @@ import math
 
 import numpy as np
 
-from pipeline.fit.kernels import (
-    njit,
-    point_gram,
-    point_gram_projected,
-    point_normal_equations,
-    point_normal_equations_projected,
-)
+from pipeline.fit.kernels import gram_of, njit, normal_equations_of
 
 # indices into the settings vector handed to the kernel
 LO, HI, NZ_MIN, MAX_IT, FTOL, XTOL, LAM0, LAM_MAX, MAX_ROT, MAX_LA, EXACT, TINY = range(12)
@@ -116,10 +110,7 @@ def rotate_frame(f, wx, wy, wz, out):  # pragma: no cover
 def _trial_cost(i, geo, y, pt, f, ax, ay):  # pragma: no cover
     """Exact-NNLS albedos and the squared residual of point i at frame f and roughness."""
     gram = np.empty(6)
-    if pt.shape[0] > 0:
-        point_gram_projected(i, geo[0], geo[1], geo[2], geo[3], geo[4], y, pt, f, ax, ay, gram)
-    else:
-        point_gram(i, geo[0], geo[1], geo[2], geo[3], geo[4], y, f, ax, ay, gram)
+    gram_of(i, geo[0], geo[1], geo[2], geo[3], geo[4], y, pt, f, ax, ay, gram)
     rd, rs = nnls2(gram[0], gram[1], gram[2], gram[3], gram[4])
     cost = (gram[5] - 2.0 * (rd * gram[3] + rs * gram[4]) + rd * rd * gram[0]
             + 2.0 * rd * rs * gram[1] + rs * rs * gram[2])
@@ -146,12 +137,8 @@ def lm_point(i, wi, h, wo, led_factor, spec_factor, y, pt, s, frame, state, yy):
     for _ in range(int(s[MAX_IT])):
         lax, lay = state[0], state[1]
         if need_jac:
-            if pt.shape[0] > 0:
-                point_normal_equations_projected(i, wi, h, wo, led_factor, spec_factor, y, pt, frame,
-                                                 math.exp(lax), math.exp(lay), state[2], state[3], jtj, g)
-            else:
-                point_normal_equations(i, wi, h, wo, led_factor, spec_factor, y, frame, math.exp(lax),
-                                       math.exp(lay), state[2], state[3], jtj, g)
+            normal_equations_of(i, wi, h, wo, led_factor, spec_factor, y, pt, frame, math.exp(lax),
+                                math.exp(lay), state[2], state[3], jtj, g)
             need_jac = False
         mean_diag = 0.0
         for r in range(7):

@@ -53,12 +53,10 @@ class PointGeometry:
         return PointGeometry(self.wi[sl], self.h[sl], self.wo[sl], self.led_factor[sl], self.fresnel[sl],
                              self.spec_factor[sl])
 
-    @staticmethod
-    def concatenate(parts: list[PointGeometry]) -> PointGeometry:
-        if len(parts) == 1:
-            return parts[0]
-        names = PointGeometry.__dataclass_fields__
-        return PointGeometry(*(torch.cat([getattr(p, f) for p in parts]) for f in names))
+    def kernel_arrays(self) -> tuple[np.ndarray, ...]:
+        """(wi, h, wo, led_factor, spec_factor) as the fused kernels take them (CPU numpy views)."""
+        return tuple(a.contiguous().numpy() for a in (self.wi, self.h, self.wo, self.led_factor,
+                                                      self.spec_factor))
 
     def leds(self, idx: torch.Tensor) -> PointGeometry:
         """The same points against a subset of the LEDs."""

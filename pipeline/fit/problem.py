@@ -55,7 +55,7 @@ def trial_costs(geo: PointGeometry, y: torch.Tensor, frame: torch.Tensor, alpha_
     if not uses_kernels(y.device):
         return solve_albedo(project(evaluate(geo, frame, alpha_x, alpha_y), projection), y)
     n, dt = len(geo), frame.dtype
-    arrays = tuple(a.contiguous().numpy() for a in (geo.wi, geo.h, geo.wo, geo.led_factor, geo.spec_factor))
+    arrays = geo.kernel_arrays()
     yn = y.contiguous().numpy()
     rows = np.arange(n, dtype=np.int64)
     out = np.empty((n, 6))
