@@ -4,7 +4,7 @@ On the virtual rig (virtual LED controller + virtual camera, the real protocol a
 formats): capture a built-in sample under the shipped model's patterns, reconstruct it;
 capture the same sample one LED at a time and fit that (the OLAT fit, the best any
 fitting of this rig can do); render the ground-truth maps, the reconstruction and the
-OLAT fit under novel lights and a novel view, and score them (pipeline.metrics).
+OLAT fit under novel lights and a novel view, and score them (pipeline.maps.metrics).
 Choices and measured figures: docs/demo.md.
 """
 
@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import CancelledError, LumistageError
-from pipeline.render import DiskLight, Light, PointLight, render_maps
-from pipeline.svbrdf import SvbrdfMaps, load_maps
+from pipeline.maps.render import DiskLight, Light, PointLight, render_maps
+from pipeline.maps.svbrdf import SvbrdfMaps, load_maps
 
 REPORT_FORMAT = "lumistage-demo-report"
 REPORT_VERSION = 1
@@ -32,6 +32,24 @@ DEFAULT_RESOLUTION = 48  # texels per side of the 120 mm sample: 2.5 mm, coarser
 DEFAULT_BINNING = 2
 NOVEL_VIEW = (70.0, -150.0, 180.0)  # not the camera (0, -200, 200): 20 deg around, 5 deg higher
 DIFF_RANGE = 0.25  # |display difference| mapped to the full colour scale of the difference images
+
+
+@dataclass(frozen=True)
+class DemoRig:
+    """A rig the demo runs on: its shipped model, the OLAT ground-truth rig (a subset of its
+    LEDs, or all of them) and the camera binning that keeps the demo within minutes."""
+
+    rig: str
+    model: str
+    olat_rig: str | None  # None: every LED of ``rig``
+    binning: int
+
+
+DEMO_RIGS = {
+    "mini": DemoRig("mini", DEFAULT_MODEL, None, DEFAULT_BINNING),  # 128 x 102 px, 640 OLAT images
+    # the paper's rig: 2,736 x 2,192 px binned 20 -> 136 x 109; OLAT over kang2018-gt's 2,560 LEDs
+    "kang2018": DemoRig("kang2018", "kang2018-32", "kang2018-gt", 20),
+}
 
 
 @dataclass(frozen=True)
@@ -181,7 +199,7 @@ def comparison_image(rows: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]])
     """
     import cv2
 
-    from pipeline.layout_image import colormap
+    from pipeline.physics.layout_image import colormap
 
     h, w = rows[0][1].shape[:2]
     scale = max(1, 192 // max(h, w))
@@ -209,28 +227,37 @@ def comparison_image(rows: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]])
     return canvas
 
 
-def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, model: str = DEFAULT_MODEL,
-                   resolution: int = DEFAULT_RESOLUTION, binning: int = DEFAULT_BINNING, seed: int = 0,
-                   device: str = "cpu", cancel: Callable[[], bool] | None = None,
-                   renders: tuple[DemoRender, ...] = NOVEL_RENDERS, olat_rig: Any = None
-                   ) -> Iterator[DemoEvent]:
+def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, rig: str = "mini",
+                   model: str | None = None, resolution: int = DEFAULT_RESOLUTION,
+                   binning: int | None = None, seed: int = 0, device: str = "cpu",
+                   cancel: Callable[[], bool] | None = None,
+                   renders: tuple[DemoRender, ...] = NOVEL_RENDERS, olat_rig: Any = None,
+                   decode: str | None = None) -> Iterator[DemoEvent]:
     """The demo as a generator of progress events; writes everything into ``out``.
 
-    ``olat_rig`` (a subset of the mini rig's LEDs) shortens the OLAT capture for tests;
-    the demo proper lights every LED of the rig.
+    ``rig``: a key of DEMO_RIGS, which gives the default ``model``, ``binning`` and OLAT rig.
+    ``olat_rig`` (a Rig, a subset of the rig's LEDs) shortens the OLAT capture for tests.
+    ``decode``: the reconstruction's decode mode (default: reconstruct's).
     """
     from pipeline.acquisition.samples import load_sample
-    from pipeline.layout_image import write_png
-    from pipeline.metrics import compare_renders, reference_exposure, to_display
-    from pipeline.reconstruct import reconstruct_steps
-    from pipeline.rig import load_rig
+    from pipeline.maps.metrics import compare_renders, reference_exposure, to_display
+    from pipeline.physics.layout_image import write_png
+    from pipeline.physics.rig import load_rig
+    from pipeline.reconstruct import DEFAULT_DECODE, reconstruct_steps
 
+    if rig not in DEMO_RIGS:
+        raise LumistageError(f"the demo runs on {', '.join(DEMO_RIGS)}, not {rig!r}")
+    setup = DEMO_RIGS[rig]
+    binning = setup.binning if binning is None else binning
+    decode = decode or DEFAULT_DECODE
     t_start, cpu_start = time.perf_counter(), time.process_time()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    rig = load_rig("mini")
+    capture_rig = load_rig(setup.rig)
+    if olat_rig is None and setup.olat_rig is not None:
+        olat_rig = load_rig(setup.olat_rig)
     truth = load_sample(sample, resolution)
-    model = str(snapshot_model(model, out / "model"))
+    model = str(snapshot_model(model or setup.model, out / "model"))
     seconds: dict[str, float] = {}
 
     def timed(stage: str, steps: Iterator[Any], convert: Callable[[Any], DemoEvent]) -> Iterator[DemoEvent]:
@@ -244,14 +271,17 @@ def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, model: str 
     def from_reconstruct(stage: str) -> Callable[[Any], DemoEvent]:
         return lambda ev: DemoEvent(stage, ev.done, ev.total, ev.message)
 
-    yield from timed("capture", capture_virtual(out / "session", rig, truth, olat=False, model=model,
-                                         binning=binning, seed=seed, cancel=cancel, stage="capture"),
+    yield from timed("capture", capture_virtual(out / "session", capture_rig, truth, olat=False,
+                                                model=model, binning=binning, seed=seed, cancel=cancel,
+                                                stage="capture"),
                      lambda e: e)
-    yield from timed("reconstruct", reconstruct_steps(out / "session", out / "maps", device, cancel=cancel),
+    yield from timed("reconstruct", reconstruct_steps(out / "session", out / "maps", device, cancel=cancel,
+                                                      decode=decode),
                      from_reconstruct("reconstruct"))
-    yield from timed("olat_capture", capture_virtual(out / "olat-session", rig, truth, olat=True, model=model,
-                                              binning=binning, seed=seed + 1, cancel=cancel,
-                                              stage="olat-capture", olat_rig=olat_rig), lambda e: e)
+    yield from timed("olat_capture", capture_virtual(out / "olat-session", capture_rig, truth, olat=True,
+                                                     model=model, binning=binning, seed=seed + 1,
+                                                     cancel=cancel, stage="olat-capture", olat_rig=olat_rig),
+                     lambda e: e)
     yield from timed("olat_fit", reconstruct_steps(out / "olat-session", out / "olat-maps", device,
                                                    cancel=cancel),
                      from_reconstruct("olat-fit"))
@@ -288,7 +318,8 @@ def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, model: str 
     olat_score = _score(scored["olat"])
     report = {
         "format": REPORT_FORMAT, "version": REPORT_VERSION,
-        "sample": sample, "rig": rig.name, "model": info.get("model"),
+        "sample": sample, "rig": capture_rig.name, "model": info.get("model"), "decode": decode,
+        "olat_rig": (olat_rig or capture_rig).name,
         "num_patterns": int(info["num_images"]), "map_resolution": list(gt.shape), "camera": info["camera"],
         "camera_noise": "virtual sensor: Poisson shot noise with a 10,000 e- full well (1 % of full scale at "
                         "full scale) plus 3 e- read noise, 12-bit, HDR bracketing",

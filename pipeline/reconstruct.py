@@ -1,6 +1,6 @@
 """Reconstruction: a capture session to SVBRDF maps (decode with the L-DAE, then fit).
 
-The maps live on a regular texel grid of the sample plane (pipeline.svbrdf). Each texel
+The maps live on a regular texel grid of the sample plane (pipeline.maps.svbrdf). Each texel
 takes the fit of the camera pixel its centre projects into (nearest pixel), and only
 those pixels are decoded and fitted, at their own plane positions, so the work is
 min(#texels, #pixels) whatever the image size. For a virtual session the grid is that of
@@ -37,12 +37,17 @@ import torch
 from pipeline.errors import CancelledError, FileFormatError, LumistageError
 from pipeline.fileio import atomic_write_json, load_json_object
 from pipeline.fit.refine import DEFAULT_NOISE
-from pipeline.svbrdf import SvbrdfMaps, save_maps, texel_centres
+from pipeline.maps.svbrdf import SvbrdfMaps, save_maps, texel_centres
 
 STATE_FORMAT = "lumistage-reconstruct-state"
 STATE_VERSION = 1
 PARTIAL = ".partial"
 DEFAULT_CHUNK_PIXELS = 2048
+# "luminance": decode each pixel once (the mean of its calibrated R, G, B measurements),
+# fit that grey lumitexel, and take the colour from the photographs by NNLS in
+# measurement space; "rgb": decode and fit each channel's lumitexel (3 decodes a pixel).
+DECODE_MODES = ("luminance", "rgb")
+DEFAULT_DECODE = "rgb"
 RAM_BUDGET_BYTES = 512 << 20  # measurements larger than this go to a memory-mapped file
 _FIT_FIELDS = ("normal", "tangent", "alpha_x", "alpha_y", "rho_d", "rho_s", "residual", "flags")
 
@@ -188,7 +193,7 @@ class _Calibration:
         """The OLAT rig with the calibrated powers of its LEDs and the calibrated camera."""
         if self.cal is None:
             return olat
-        from pipeline.rig import rig_from_dict
+        from pipeline.physics.rig import rig_from_dict
 
         calibrated = self.cal.apply_to_rig(capture_rig)
         rel = np.ones(capture_rig.num_leds) if self.cal.led_power is None else np.asarray(self.cal.led_power)
@@ -210,9 +215,12 @@ class _Plan:
     """What a session's reconstruction computes: grid, pixels, rigs, decoder, measurement scale."""
 
     def __init__(self, session: Any, resolution: int | None, device: str, refine: bool = True,
-                 noise: float = DEFAULT_NOISE) -> None:
+                 noise: float = DEFAULT_NOISE, decode: str = DEFAULT_DECODE) -> None:
+        if decode not in DECODE_MODES:
+            raise LumistageError(f"decode mode must be one of {', '.join(DECODE_MODES)}, got {decode!r}")
         self.session = session
         self.refine = refine
+        self.decode = decode
         self.noise = noise
         self.kind = session.kind
         self.grid = texel_grid(session, resolution)
@@ -260,6 +268,8 @@ class _Plan:
         if self.model is not None:
             h.update(self.model.sha256.encode())
             h.update(f"refine {self.noise!r}".encode() if self.refine else b"decoded-only")
+            if self.decode != "rgb":  # (rgb runs keep the fingerprint they always had)
+                h.update(f"decode {self.decode}".encode())
         return h.hexdigest()
 
 
@@ -290,10 +300,13 @@ def _calibrated(plan: _Plan, meas: np.ndarray, device: str) -> torch.Tensor:
 
 
 def _lumitexels(plan: _Plan, calibrated: torch.Tensor) -> torch.Tensor:
-    """Calibrated measurements (n, 3, #) to RGB lumitexels (n, 3, c)."""
+    """Calibrated measurements (n, 3, #) to lumitexels: RGB (n, 3, c), or grey (n, c) when
+    the plan decodes luminance."""
     n, _, k = calibrated.shape
     if plan.model is None:
         return calibrated * plan.scale
+    if plan.decode == "luminance":
+        return plan.model.decode(calibrated.mean(dim=1))
     decoded = plan.model.decode(calibrated.reshape(n * 3, k))
     return decoded.reshape(n, 3, -1)
 
@@ -302,15 +315,20 @@ def _fit_chunk(plan: _Plan, meas: np.ndarray, positions: np.ndarray, device: str
                cancel: Callable[[], bool] | None) -> Any:
     """Decode (or take the OLAT lumitexels), fit, and refine against the measurements."""
     from pipeline.fit import fit_lumitexels
+    from pipeline.fit.lm import LmSettings
     from pipeline.fit.refine import refine_with_measurements
 
     calibrated = _calibrated(plan, meas, device)
     lum = _lumitexels(plan, calibrated)
     fit = fit_lumitexels(plan.fit_rig, lum, positions, device=device, cancel=cancel)
-    if plan.model is None or not plan.refine:
+    if plan.model is None or (not plan.refine and plan.decode == "rgb"):
         return fit
+    # the refinement; for a luminance decode without it, only its colour NNLS against the
+    # photographs (no LM iteration), which gives the grey fit its RGB albedos
+    settings = None if plan.refine else LmSettings(max_iterations=0)
     return refine_with_measurements(plan.fit_rig, fit, calibrated, plan.model.patterns_quantized(),
-                                    positions, device=device, noise=plan.noise, cancel=cancel)
+                                    positions, device=device, noise=plan.noise if plan.refine else 0.0,
+                                    settings=settings, cancel=cancel)
 
 
 def reconstruct_steps(
@@ -323,12 +341,13 @@ def reconstruct_steps(
     resolution: int | None = None,
     refine: bool = True,
     noise: float = DEFAULT_NOISE,
+    decode: str = DEFAULT_DECODE,
 ) -> Iterator[ReconstructEvent]:
     """The reconstruction as a generator of progress events (a studio worker drives it).
 
     ``refine``: after fitting the decoded lumitexels, refine each fit against the
     photographs themselves until its residual reaches ``noise`` (pipeline.fit.refine);
-    OLAT sessions are fitted directly either way.
+    OLAT sessions are fitted directly either way. ``decode``: one of DECODE_MODES.
     """
     from pipeline.acquisition.session import Session
 
@@ -346,7 +365,7 @@ def reconstruct_steps(
         raise LumistageError(f"{out}: the maps folder must not be the session folder")
     if not 0.0 <= noise < 1.0:
         raise LumistageError(f"measurement noise must be in [0, 1), got {noise}")
-    plan = _Plan(session, resolution, device, refine, noise)
+    plan = _Plan(session, resolution, device, refine, noise, decode)
     partial = out / PARTIAL
     state = {"format": STATE_FORMAT, "version": STATE_VERSION, "fingerprint": plan.fingerprint(),
              "chunk_pixels": int(chunk_pixels), "pixels": int(plan.pixels.size)}
@@ -435,6 +454,7 @@ def _assemble(plan: _Plan, fits: dict[str, np.ndarray], seconds: float, device: 
             "calibration": plan.calibration.source,
             "refinement": ({"in_measurement_space": True, "noise": plan.noise}
                            if plan.model is not None and plan.refine else None),
+            "decode": None if plan.model is None else plan.decode,
             "pixels_fitted": int(plan.pixels.size),
             "texel_to_pixel": "the pixel inside the texel closest to its centre, else the pixel the "
                               "centre projects into (then mask = 0)",
@@ -455,10 +475,11 @@ def reconstruct_session(
     resolution: int | None = None,
     refine: bool = True,
     noise: float = DEFAULT_NOISE,
+    decode: str = DEFAULT_DECODE,
 ) -> Path:
     """Interface G: reconstruct a session into a maps folder and return its path."""
     steps = reconstruct_steps(session_folder, out_folder, device, chunk_pixels, cancel, resume, resolution,
-                              refine, noise)
+                              refine, noise, decode)
     for event in steps:
         if progress is not None:
             progress(event.done, event.total)

@@ -17,6 +17,15 @@ def pytest_configure(config: pytest.Config) -> None:
     torch.set_num_threads(1)  # every test process; test files need no fixture of their own
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    # After pytest-xvfb has had its chance to start Xvfb: with no display server at all
+    # (a bare machine), Qt runs on its offscreen platform and GL through EGL, instead of
+    # aborting the whole run in the first Qt test.
+    from app.studio.display import offscreen_when_headless
+
+    offscreen_when_headless()
+
+
 @pytest.fixture(autouse=True)
 def _seeded() -> None:
     import numpy as np
@@ -28,20 +37,20 @@ def _seeded() -> None:
 
 @pytest.fixture(scope="session")
 def mini_rig():
-    from pipeline.rig import load_rig
+    from pipeline.physics.rig import load_rig
 
     return load_rig("mini")
 
 
 @pytest.fixture(scope="session")
 def gt_rig():
-    from pipeline.rig import load_rig
+    from pipeline.physics.rig import load_rig
 
     return load_rig("kang2018-gt")
 
 
 @pytest.fixture(scope="session")
 def full_rig():
-    from pipeline.rig import load_rig
+    from pipeline.physics.rig import load_rig
 
     return load_rig("kang2018")

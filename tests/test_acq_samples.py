@@ -14,7 +14,7 @@ from pipeline.acquisition.samples import (
     load_sample,
 )
 from pipeline.errors import LumistageError
-from pipeline.svbrdf import save_maps
+from pipeline.maps.svbrdf import save_maps
 
 
 @pytest.mark.parametrize("name", SAMPLE_NAMES + TARGET_NAMES)

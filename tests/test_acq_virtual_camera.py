@@ -9,7 +9,7 @@ import torch
 from pipeline.acquisition.camera import FULL_SCALE
 from pipeline.acquisition.samples import builtin_sample
 from pipeline.acquisition.virtual_camera import SensorNoise, TrackedController, VirtualCamera
-from pipeline.lumitexel import RigTensors, render_lumitexels
+from pipeline.physics.lumitexel import RigTensors, render_lumitexels
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.brdf import (
+from pipeline.physics.brdf import (
     F0,
     ggx_brdf,
     ggx_distribution,

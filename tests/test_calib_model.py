@@ -14,7 +14,7 @@ from pipeline.acquisition.session import Session
 from pipeline.calibration.charuco import BoardSpec, render_view, standard_views
 from pipeline.calibration.model import Calibration
 from pipeline.errors import FileFormatError, LumistageError
-from pipeline.rig import load_rig
+from pipeline.physics.rig import load_rig
 
 
 def test_round_trip_and_application(tmp_path, mini_rig):

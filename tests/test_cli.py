@@ -45,3 +45,15 @@ def test_bench_synth_prints_figures(capsys: pytest.CaptureFixture[str]) -> None:
     rows = json.loads(capsys.readouterr().out)
     assert rows[0]["rig"] == "mini" and rows[0]["lumitexels_per_s"] > 0
     assert rows[0]["ns_per_led_evaluation"] > 0
+
+
+def test_studio_without_a_display_says_what_to_do(monkeypatch: pytest.MonkeyPatch,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    import sys
+
+    for name in ("DISPLAY", "WAYLAND_DISPLAY", "QT_QPA_PLATFORM"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    assert main(["studio", "--no-connect"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no display" in err[0] and "xvfb-run" in err[0] and "--self-test" in err[0]

@@ -49,7 +49,7 @@ def test_comparison_image_layout():
 
 
 def test_metrics_behave():
-    from pipeline.metrics import compare_renders, psnr, ssim
+    from pipeline.maps.metrics import compare_renders, psnr, ssim
 
     rng = np.random.default_rng(0)
     a = rng.uniform(0, 1, (32, 32, 3))
@@ -75,7 +75,7 @@ def test_read_report_checks_format(tmp_path):
 @pytest.mark.slow
 def test_tiny_demo_end_to_end(tmp_path, mini_rig):
     from pipeline.demo import NOVEL_RENDERS, read_report, run_demo_steps
-    from pipeline.rig import rig_from_dict
+    from pipeline.physics.rig import rig_from_dict
 
     src = json.loads(json.dumps(mini_rig.source))
     src["name"] = "mini-top"
@@ -109,6 +109,7 @@ def test_cli_defaults_match_the_pipeline():
     assert (cmd_demo.DEFAULT_SAMPLE, cmd_demo.DEFAULT_RESOLUTION, cmd_demo.DEFAULT_BINNING) == (
         demo.DEFAULT_SAMPLE, demo.DEFAULT_RESOLUTION, demo.DEFAULT_BINNING)
     assert cmd_rec.DEFAULT_CHUNK_PIXELS == rec.DEFAULT_CHUNK_PIXELS
+    assert (cmd_rec.DECODE_MODES, cmd_rec.DEFAULT_DECODE) == (rec.DECODE_MODES, rec.DEFAULT_DECODE)
 
 
 def test_snapshot_model_copies_and_verifies(tmp_path):

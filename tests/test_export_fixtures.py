@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from pipeline.svbrdf import SvbrdfMaps
+from pipeline.maps.svbrdf import SvbrdfMaps
 
 
 def varied_maps(h: int = 12, w: int = 16, seed: int = 0, tilt: float = 0.25,

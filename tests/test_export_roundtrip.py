@@ -1,4 +1,4 @@
-"""Round trips: exported files read back and rendered (pipeline.render.render_maps) match the source.
+"""Round trips: exported files read back and rendered (pipeline.maps.render.render_maps) match the source.
 
 Tolerances (docs/export.md): relative RMSE over five light/view setups, and the worst
 peak-relative error. 16-bit PNGs (glTF, texture-set PNGs) quantise; EXRs are exact.
@@ -16,7 +16,7 @@ from test_export_fixtures import flat_isotropic_grey, varied_maps
 from app.cli.main import main
 from pipeline.export import export_maps
 from pipeline.export.measure import measure_export
-from pipeline.svbrdf import save_maps
+from pipeline.maps.svbrdf import save_maps
 
 PNG16_RMSE, PNG16_PEAK = 0.005, 0.01
 EXACT = 1e-5

@@ -9,7 +9,7 @@ import torch
 from pipeline.errors import CancelledError, LumistageError
 from pipeline.fit import FitFlags, FitResult, fit_lumitexels
 from pipeline.fit.flags import describe
-from pipeline.lumitexel import RigTensors, render_lumitexels
+from pipeline.physics.lumitexel import RigTensors, render_lumitexels
 
 
 def _render(rig, normal, tangent, rho_d, rho_s, ax, ay, position=None):
@@ -102,9 +102,11 @@ def test_grey_input_gives_equal_channels_and_swapped_alphas_canonical(mini_rig) 
 
 def test_progress_and_cancel(mini_rig, monkeypatch: pytest.MonkeyPatch) -> None:
     import pipeline.fit.fitter as fitter
+    from pipeline.fit.engines import BatchedTorchEngine, CompiledCpuEngine
 
     monkeypatch.setattr(fitter, "CHUNK_ELEMENTS", 640 * 16)  # chunks of 16 points
-    monkeypatch.setattr(fitter, "FUSED_CHUNK_ELEMENTS", 640 * 16)
+    for engine in (CompiledCpuEngine, BatchedTorchEngine):
+        monkeypatch.setattr(engine, "chunk_elements", 640 * 16)
     m, pos = _render(mini_rig, [[0, 0, 1]] * 40, [[1, 0, 0]] * 40, [0.5] * 40, [0.5] * 40,
                      [0.1] * 40, [0.1] * 40)
     seen: list[tuple[int, int]] = []

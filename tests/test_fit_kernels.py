@@ -10,19 +10,29 @@ import pytest
 import torch
 
 from pipeline.fit import fit_lumitexels, kernels
+from pipeline.fit.engines import CompiledCpuEngine, select_engine
 from pipeline.fit.lm import LmSettings, LmState, initial_state, levenberg_marquardt
 from pipeline.fit.model import evaluate, point_geometry
 from pipeline.fit.nnls import gram
-from pipeline.fit.problem import project, trial_costs, uses_kernels
+from pipeline.fit.problem import project
 from pipeline.fit.refine import refine_with_measurements
 from pipeline.fit.start import frame_from, ranked_starts
 from pipeline.fit.synthetic import synthetic_set
-from pipeline.lumitexel import RigTensors
+from pipeline.physics.lumitexel import RigTensors
+from pipeline.physics.rig import rig_from_dict
+from pipeline.physics.synthesis import sample_parameters
 from pipeline.resources import resource_path
-from pipeline.rig import rig_from_dict
-from pipeline.synthesis import sample_parameters
 
 pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba kernels not available")
+
+
+def trial_costs(geo, y, frame, alpha_x, alpha_y, projection=None):  # type: ignore[no-untyped-def]
+    """The trial costs of the engine a fit on ``y``'s device would choose."""
+    return select_engine(y.device).trial_costs(geo, y, frame, alpha_x, alpha_y, projection)
+
+
+def uses_kernels(device: torch.device) -> bool:
+    return isinstance(select_engine(device), CompiledCpuEngine)
 
 
 def _problem(rig, n: int, dtype: torch.dtype, seed: int = 0):

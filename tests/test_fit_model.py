@@ -10,12 +10,12 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from pipeline.bench.fit_baseline import PointProblem, start_vector
 from pipeline.fit.model import evaluate, orthonormalise, point_geometry, rotate_frames
 from pipeline.fit.nnls import nnls2
-from pipeline.fit.reference import PointProblem, start_vector
 from pipeline.fit.start import frame_from
-from pipeline.lumitexel import RigTensors, render_lumitexels
-from pipeline.synthesis import sample_parameters
+from pipeline.physics.lumitexel import RigTensors, render_lumitexels
+from pipeline.physics.synthesis import sample_parameters
 
 
 def _params(rig, n: int, seed: int = 0):

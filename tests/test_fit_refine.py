@@ -41,7 +41,7 @@ def problem(mini_rig):
 
 
 def _measurement_residual(rig, fit, meas, patterns, pos) -> np.ndarray:
-    from pipeline.lumitexel import RigTensors, render_lumitexels
+    from pipeline.physics.lumitexel import RigTensors, render_lumitexels
 
     t = lambda v: torch.as_tensor(np.asarray(v, dtype=np.float64))  # noqa: E731
     m = render_lumitexels(RigTensors.from_rig(rig, dtype=torch.float64), t(pos), t(fit.normal),
@@ -98,7 +98,7 @@ def test_skipped_points_keep_their_fit_and_flags(mini_rig, problem) -> None:
 
 def test_noise_sweep_refuses_a_folder_that_is_not_a_finished_demo(tmp_path) -> None:
     from pipeline.errors import LumistageError
-    from pipeline.refine_sweep import sweep
+    from pipeline.experiments.refine_noise import sweep
 
     with pytest.raises(LumistageError, match="not a finished demo folder"):
         sweep([tmp_path], [0.01], tmp_path / "out")

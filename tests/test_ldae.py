@@ -12,7 +12,7 @@ import torch
 from pipeline.errors import FileFormatError, LumistageError
 from pipeline.ldae.loss import barrier, l_auto, safe_log1p, total_loss
 from pipeline.ldae.model import (
-    KANG2018_WIDTHS,
+    WIDTH_PRESETS,
     LdaeArchitecture,
     LdaeNet,
     default_hidden_widths,
@@ -45,7 +45,7 @@ def test_architecture_shapes_and_layer_order():
     assert isinstance(net.decoder.net[-1], torch.nn.Linear)  # the last layer is linear
     widths = [f.out_features for f in fcs]
     assert widths[:-1] == sorted(widths[:-1])
-    assert default_hidden_widths(10240) == KANG2018_WIDTHS
+    assert default_hidden_widths(10240) == WIDTH_PRESETS["tiny"]  # the sweep's choice (docs/ldae.md)
     x = torch.rand(5, 640)
     net.eval()
     assert net(x).shape == (5, 640)

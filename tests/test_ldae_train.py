@@ -32,7 +32,7 @@ def run_all(*args, **kw):
 
 def test_training_lowers_validation_loss_and_writes_run(tmp_path, mini_rig):
     cfg = tiny_config(steps=60)
-    from pipeline.synthesis import fixed_set
+    from pipeline.physics.synthesis import fixed_set
 
     net0 = build_net(mini_rig, cfg, resolve_device("cpu"))
     val = fixed_set(mini_rig, cfg.validation_size, seed=cfg.validation_seed)

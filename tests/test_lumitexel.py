@@ -13,9 +13,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.cli.main import main
-from pipeline.lumitexel import RigTensors, render_lumitexels
+from pipeline.physics.lumitexel import RigTensors, render_lumitexels
+from pipeline.physics.rig import rig_from_dict
 from pipeline.resources import resource_path
-from pipeline.rig import rig_from_dict
 
 F0 = 0.04
 

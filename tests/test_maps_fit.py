@@ -1,4 +1,4 @@
-"""A fit over an image grid becomes a maps folder (pipeline.svbrdf format) and reads back."""
+"""A fit over an image grid becomes a maps folder (pipeline.maps.svbrdf format) and reads back."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import torch
 from pipeline.errors import LumistageError
 from pipeline.fit import FitFlags, fit_lumitexels
 from pipeline.fit.maps import maps_to_points, result_to_maps
-from pipeline.lumitexel import RigTensors, render_lumitexels
-from pipeline.svbrdf import SvbrdfMaps, load_maps, preview_images, save_maps
+from pipeline.maps.svbrdf import SvbrdfMaps, load_maps, preview_images, save_maps
+from pipeline.physics.lumitexel import RigTensors, render_lumitexels
 
 
 def _truth(h: int = 6, w: int = 8) -> SvbrdfMaps:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 def test_memory_bench_reconstructs_its_chunks_in_a_fresh_process(tmp_path) -> None:
     from pipeline.acquisition.session import Session
-    from pipeline.memory_bench import measure
+    from pipeline.bench.memory import measure
 
     r = measure(tmp_path, "mini", num_patterns=16, size=24, chunks=1, chunk_pixels=64, log=lambda s: None)
     s = Session.open(tmp_path / "session")

@@ -16,7 +16,7 @@ RESOLUTION = 6  # 6 x 6 texels of 20 mm, each larger than a binned pixel
 
 def _uniform_sample(resolution: int):
     """A sample whose every texel is the same glossy anisotropic material, tilted a little."""
-    from pipeline.svbrdf import SvbrdfMaps
+    from pipeline.maps.svbrdf import SvbrdfMaps
 
     h = w = resolution
     n = np.array([0.15, -0.1, 1.0])
@@ -74,7 +74,7 @@ def plain_maps(patterns_session, tmp_path_factory):
 @pytest.fixture(scope="module")
 def top_rig(mini_rig):
     """The mini rig's top board alone: an OLAT rig that is a subset of mini (192 LEDs)."""
-    from pipeline.rig import rig_from_dict
+    from pipeline.physics.rig import rig_from_dict
 
     src = json.loads(json.dumps(mini_rig.source))
     src["name"] = "mini-top"
@@ -104,7 +104,7 @@ def test_texel_pixels_see_their_texels(patterns_session):
 
 
 def test_reconstruct_patterns_session(plain_maps):
-    from pipeline.svbrdf import load_maps
+    from pipeline.maps.svbrdf import load_maps
 
     out, calls = plain_maps
     maps = load_maps(out)
@@ -120,8 +120,8 @@ def test_reconstruct_patterns_session(plain_maps):
 
 def test_refinement_against_the_photographs_beats_the_decoded_fit(patterns_session, plain_maps, tmp_path):
     from pipeline.acquisition.session import Session
+    from pipeline.maps.svbrdf import load_maps
     from pipeline.reconstruct import _Plan, reconstruct_session
-    from pipeline.svbrdf import load_maps
 
     refined = load_maps(plain_maps[0])
     decoded = load_maps(reconstruct_session(patterns_session, tmp_path / "decoded", refine=False))
@@ -143,9 +143,38 @@ def test_refinement_against_the_photographs_beats_the_decoded_fit(patterns_sessi
     assert len(prints) == 3
 
 
+def test_luminance_decode_recovers_colour_from_the_photographs(patterns_session, plain_maps, tmp_path):
+    """One decode per pixel: the frame and roughness from the grey lumitexel, the RGB albedos
+    from the photographs (with and without the refinement), as accurate as three decodes."""
+    from pipeline.acquisition.session import Session
+    from pipeline.maps.svbrdf import load_maps
+    from pipeline.reconstruct import _Plan, reconstruct_session
+
+    rgb = load_maps(plain_maps[0])
+    gt = _uniform_sample(RESOLUTION)
+    for refine in (True, False):
+        lum = load_maps(reconstruct_session(patterns_session, tmp_path / f"lum-{refine}", decode="luminance",
+                                            refine=refine))
+        assert lum.metadata["decode"] == "luminance"
+        m = rgb.mask & lum.mask
+        ang = np.degrees(np.arccos(np.clip(np.sum(lum.normal * gt.normal, -1), -1, 1)))[m]
+        assert np.median(ang) < 10.0
+        # the colour differs per channel as the sample's does (not a grey copy)
+        ratio = np.median(lum.rho_d[m], axis=0) / np.array([0.5, 0.3, 0.2])
+        assert np.all(np.abs(ratio / ratio.mean() - 1) < 0.15), ratio
+        err_lum = np.median(np.abs(lum.rho_d - gt.rho_d)[m])
+        assert err_lum < 0.15
+        if refine:
+            assert err_lum <= 1.5 * np.median(np.abs(rgb.rho_d - gt.rho_d)[m]) + 0.01
+    s = Session.open(patterns_session)
+    assert _Plan(s, None, "cpu", decode="luminance").fingerprint() != _Plan(s, None, "cpu").fingerprint()
+    with pytest.raises(LumistageError, match="decode mode"):
+        _Plan(s, None, "cpu", decode="hsv")
+
+
 def test_reconstruct_olat_session_is_accurate(tmp_path, mini_rig, top_rig):
+    from pipeline.maps.svbrdf import load_maps
     from pipeline.reconstruct import reconstruct_session
-    from pipeline.svbrdf import load_maps
 
     gt = _uniform_sample(3)
     session = _capture(tmp_path / "olat", mini_rig, gt, olat_rig=top_rig)
@@ -162,8 +191,8 @@ def test_reconstruct_olat_session_is_accurate(tmp_path, mini_rig, top_rig):
 
 def test_cancel_then_resume_skips_finished_chunks(patterns_session, plain_maps, tmp_path, monkeypatch):
     import pipeline.fit
+    from pipeline.maps.svbrdf import load_maps
     from pipeline.reconstruct import reconstruct_steps
-    from pipeline.svbrdf import load_maps
 
     out = tmp_path / "maps"
     fitted = []
@@ -196,7 +225,7 @@ def test_cancel_then_resume_skips_finished_chunks(patterns_session, plain_maps, 
 def test_stale_partial_discarded_and_measurements_memory_mapped(patterns_session, tmp_path, monkeypatch):
     """Partial results of other inputs are thrown away; large measurements go to a memmap."""
     import pipeline.reconstruct as rec
-    from pipeline.svbrdf import load_maps
+    from pipeline.maps.svbrdf import load_maps
 
     out = tmp_path / "maps"
     (out / rec.PARTIAL).mkdir(parents=True)
@@ -237,8 +266,8 @@ def test_calibration_scales_the_albedo(patterns_session, plain_maps, tmp_path, m
     import shutil
 
     from pipeline.calibration.model import Calibration
+    from pipeline.maps.svbrdf import load_maps
     from pipeline.reconstruct import reconstruct_session
-    from pipeline.svbrdf import load_maps
 
     plain = load_maps(plain_maps[0])
     calibrated = tmp_path / "session"
@@ -257,7 +286,7 @@ def test_calibration_scales_the_albedo(patterns_session, plain_maps, tmp_path, m
 
 
 def test_bench_decode_figures_are_consistent():
-    from app.cli.bench_reconstruct import measure_decode
+    from pipeline.bench.reconstruct import measure_decode
 
     r = measure_decode("mini-16", 256, 1, "cpu")
     assert r["batch"] == 256 and r["decode_lumitexels_per_s"] > 0 and r["bare_decoder_lumitexels_per_s"] > 0

@@ -1,4 +1,4 @@
-"""pipeline.render against an independent float64 evaluation and the lumitexel renderer."""
+"""pipeline.maps.render against an independent float64 evaluation and the lumitexel renderer."""
 
 from __future__ import annotations
 
@@ -9,8 +9,7 @@ import pytest
 import torch
 
 from pipeline.errors import LumistageError
-from pipeline.lumitexel import RigTensors, render_lumitexels
-from pipeline.render import (
+from pipeline.maps.render import (
     DiskLight,
     PointLight,
     default_power,
@@ -19,7 +18,8 @@ from pipeline.render import (
     parse_light,
     render_maps,
 )
-from pipeline.svbrdf import SvbrdfMaps
+from pipeline.maps.svbrdf import SvbrdfMaps
+from pipeline.physics.lumitexel import RigTensors, render_lumitexels
 
 
 def random_maps(h: int, w: int, seed: int = 0, extent: float = 60.0) -> SvbrdfMaps:
@@ -41,7 +41,7 @@ def random_maps(h: int, w: int, seed: int = 0, extent: float = 60.0) -> SvbrdfMa
 
 
 def reference_radiance(maps: SvbrdfMaps, points, view) -> np.ndarray:
-    """Texel by texel in float64 numpy, written from the formulas, not from pipeline.brdf."""
+    """Texel by texel in float64 numpy, written from the formulas, not from pipeline.physics.brdf."""
     h, w = maps.shape
     pos = maps.positions()
     out = np.zeros((h, w, 3))
@@ -177,7 +177,7 @@ def test_display_image_is_srgb():
 def test_render_command_writes_exr_and_png(tmp_path, capsys):
     from app.cli.main import main
     from pipeline.exr import read_exr
-    from pipeline.svbrdf import save_maps
+    from pipeline.maps.svbrdf import save_maps
 
     maps = random_maps(6, 8, seed=4)
     save_maps(maps, tmp_path / "maps", previews=False)

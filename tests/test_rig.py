@@ -11,9 +11,9 @@ import pytest
 
 from app.cli.main import main
 from pipeline.errors import FileFormatError, LumistageError
+from pipeline.physics.rig import load_rig, rig_from_dict
+from pipeline.physics.rig_presets import PRESETS, brightest_led_gain
 from pipeline.resources import resource_path
-from pipeline.rig import load_rig, rig_from_dict
-from pipeline.rig_presets import PRESETS, brightest_led_gain
 
 
 @pytest.mark.parametrize(

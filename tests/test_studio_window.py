@@ -191,7 +191,7 @@ def test_open_command_refuses_a_bad_folder(tmp_path, capsys):
 
 def test_calibrate_panel_shows_a_calibration_and_refuses_another_rigs(window, qtbot, tmp_path):
     from pipeline.calibration.model import Calibration
-    from pipeline.rig import load_rig
+    from pipeline.physics.rig import load_rig
 
     cal = Calibration.new(window.state.rig)
     cal.albedo_scale = 1.25
@@ -215,8 +215,8 @@ def test_calibrate_panel_shows_a_calibration_and_refuses_another_rigs(window, qt
 
 def test_preview_opens_maps_and_drives_the_viewport(window, qtbot, tmp_path):
     from pipeline.acquisition.samples import builtin_sample
-    from pipeline.render import DiskLight
-    from pipeline.svbrdf import save_maps
+    from pipeline.maps.render import DiskLight
+    from pipeline.maps.svbrdf import save_maps
 
     folder = save_maps(builtin_sample("leather", 32), tmp_path / "maps")
     window.open_maps(folder)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.brdf import ALPHA_MAX, ALPHA_MIN
-from pipeline.synthesis import LumitexelStream, fixed_set, sample_from_maps, sample_parameters
+from pipeline.physics.brdf import ALPHA_MAX, ALPHA_MIN
+from pipeline.physics.synthesis import LumitexelStream, fixed_set, sample_from_maps, sample_parameters
 
 
 def test_distributions(mini_rig) -> None:

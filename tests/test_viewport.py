@@ -1,12 +1,12 @@
-"""The relight viewport's shaders against pipeline.render, headless (EGL) and in the Qt widget."""
+"""The relight viewport's shaders against pipeline.maps.render, headless (EGL) and in the Qt widget."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from pipeline.metrics import compare_renders, psnr
-from pipeline.render import DiskLight, PointLight, render_maps
+from pipeline.maps.metrics import compare_renders, psnr
+from pipeline.maps.render import DiskLight, PointLight, render_maps
 
 moderngl = pytest.importorskip("moderngl")
 
@@ -63,7 +63,7 @@ def test_egl_context_without_display_matches_render_maps(tmp_path, maps):
     import sys
     from pathlib import Path
 
-    from pipeline.svbrdf import save_maps
+    from pipeline.maps.svbrdf import save_maps
 
     save_maps(maps, tmp_path / "maps", previews=False)
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}

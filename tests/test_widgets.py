@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from PySide6.QtCore import QPoint, Qt
 
-from pipeline.svbrdf import SvbrdfMaps
+from pipeline.maps.svbrdf import SvbrdfMaps
 
 
 @pytest.fixture(autouse=True)
@@ -30,7 +30,7 @@ def small_maps(h: int = 12, w: int = 16) -> SvbrdfMaps:
 
 @pytest.mark.parametrize("scale", [0.7, 0.25])
 def test_led_layout_picture_is_the_pipeline_picture(mini_rig, scale):
-    from pipeline.layout_image import colormap, layout_image
+    from pipeline.physics.layout_image import colormap, layout_image
     from widgets.led_layout_view import layout_geometry, paint_layout
 
     values = np.random.default_rng(0).uniform(0, 1, mini_rig.num_leds)

@@ -1,8 +1,8 @@
 """The moderngl relight renderer shared by the Preview viewport and headless previews/tests.
 
 It draws the sample-plane quad textured with the SVBRDF maps (float32 textures) and
-shades it in GLSL (resources/shaders/) with the BRDF of pipeline.brdf, under the emitter
-points of a pipeline.render light, so the viewport matches ``lumistage render``. It runs
+shades it in GLSL (resources/shaders/) with the BRDF of pipeline.physics.brdf, under the emitter
+points of a pipeline.maps.render light, so the viewport matches ``lumistage render``. It runs
 in any moderngl context: Qt's (RelightView) or a standalone EGL one (``standalone``).
 """
 
@@ -16,9 +16,9 @@ import moderngl
 import numpy as np
 
 from pipeline.errors import LumistageError
-from pipeline.render import DiskLight, Light, LightPoints, PointLight
+from pipeline.maps.render import DiskLight, Light, LightPoints, PointLight
+from pipeline.maps.svbrdf import SvbrdfMaps
 from pipeline.resources import resource_path
-from pipeline.svbrdf import SvbrdfMaps
 
 MAX_LIGHT_POINTS = 64  # must equal MAX_LIGHT_POINTS in relight.frag
 _INCLUDE = re.compile(r'^#include "([\w.\-]+)"\s*$', re.MULTILINE)
@@ -288,12 +288,12 @@ def standalone(backend: str | None = "auto") -> tuple[moderngl.Context, RelightR
 
 
 def _self_check() -> None:
-    """``python -m widgets.gl_renderer``: texel-space shaders vs pipeline.render, PSNR per light."""
+    """``python -m widgets.gl_renderer``: texel-space shaders vs pipeline.maps.render, PSNR per light."""
     import sys
 
-    from pipeline.metrics import psnr
-    from pipeline.render import render_maps
-    from pipeline.svbrdf import load_maps
+    from pipeline.maps.metrics import psnr
+    from pipeline.maps.render import render_maps
+    from pipeline.maps.svbrdf import load_maps
 
     maps = load_maps(sys.argv[1])
     view = (10.0, -180.0, 210.0)

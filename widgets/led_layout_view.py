@@ -1,7 +1,7 @@
 """The rig's five LED boards unfolded in 2-D, each LED coloured by a value (a pattern, a state).
 
-Takes a ``pipeline.rig.Rig`` and a (c,) array in lumitexel order. The picture has the geometry and
-colours ``pipeline.layout_image`` draws for the command line (inferno colour map), so the
+Takes a ``pipeline.physics.rig.Rig`` and a (c,) array in lumitexel order. The picture has the geometry and
+colours ``pipeline.physics.layout_image`` draws for the command line (inferno colour map), so the
 studio and the PNGs agree; it is painted by indexing a per-rig label image (fast enough to
 redraw 10,240 LEDs many times a second); hovering an LED shows its index, board, row/column and value.
 """
@@ -36,7 +36,7 @@ _GEOMETRY_CACHE: dict[tuple[str, float], LayoutGeometry] = {}
 
 
 def layout_geometry(rig, scale: float) -> LayoutGeometry:
-    """The geometry ``pipeline.layout_image.layout_image`` uses, computed once per rig and scale."""
+    """The geometry ``pipeline.physics.layout_image.layout_image`` uses, computed once per rig and scale."""
     key = (rig.hash, float(scale))
     if key in _GEOMETRY_CACHE:
         return _GEOMETRY_CACHE[key]
@@ -122,7 +122,7 @@ class LedLayoutView(QWidget):
         return 560.0 / max(width, 1.0)
 
     def _render(self) -> None:
-        from pipeline.layout_image import colormap
+        from pipeline.physics.layout_image import colormap
 
         geo = layout_geometry(self.rig, self._scale())
         self._px, self._py, self._cell, self._labels = geo.px, geo.py, geo.cell, geo.labels

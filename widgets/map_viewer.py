@@ -1,6 +1,6 @@
-"""Look at SVBRDF parameter maps (``pipeline.svbrdf.SvbrdfMaps``): one map at a time or all.
+"""Look at SVBRDF parameter maps (``pipeline.maps.svbrdf.SvbrdfMaps``): one map at a time or all.
 
-The pictures are ``pipeline.svbrdf.preview_images`` (the same as the maps folder's PNGs:
+The pictures are ``pipeline.maps.svbrdf.preview_images`` (the same as the maps folder's PNGs:
 vectors as (v + 1) / 2, αx/αy in red/green with α = 0.5 at full intensity, albedos sRGB);
 the read-out under the mouse gives the linear values of every map at that texel.
 """
@@ -62,7 +62,7 @@ class MapViewer(QWidget):
         self.mode.currentIndexChanged.connect(self._apply_mode)
 
     def set_maps(self, maps, label: str = "") -> None:
-        from pipeline.svbrdf import preview_images
+        from pipeline.maps.svbrdf import preview_images
 
         self.maps = maps
         previews = preview_images(maps)

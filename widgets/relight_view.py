@@ -1,7 +1,7 @@
 """RelightView: the Preview viewport, an SVBRDF on the sample plane relit in real time.
 
 A QOpenGLWidget whose moderngl context comes from Qt's; the shading is
-widgets.gl_renderer (same GLSL as the headless tests, same BRDF as pipeline.render).
+widgets.gl_renderer (same GLSL as the headless tests, same BRDF as pipeline.maps.render).
 Mouse: left-drag moves the light in its horizontal plane, right-drag (or Shift+left)
 orbits the view, the wheel zooms; Ctrl+wheel raises or lowers the light.
 """
@@ -16,8 +16,8 @@ from PySide6.QtCore import QPointF, Qt, Signal
 from PySide6.QtGui import QImage, QMouseEvent, QWheelEvent
 from PySide6.QtOpenGLWidgets import QOpenGLWidget
 
-from pipeline.render import DiskLight, Light, PointLight
-from pipeline.svbrdf import SvbrdfMaps
+from pipeline.maps.render import DiskLight, Light, PointLight
+from pipeline.maps.svbrdf import SvbrdfMaps
 from widgets.gl_renderer import OrbitCamera, RelightRenderer
 
 _ORBIT_DEG_PER_PIXEL = 0.4

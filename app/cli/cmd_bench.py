@@ -1,13 +1,14 @@
 """``lumistage bench ...``: benchmarks that print figures (never run as tests).
 
-Each ``bench_<name>.py`` module in this package adds one benchmark via ``register``.
+Each module of :mod:`app.cli.bench` adds one benchmark via ``register``; the measuring
+itself lives in the module of the same name in :mod:`pipeline.bench`.
 """
 
 from __future__ import annotations
 
 import argparse
 
-import app.cli as cli_package
+import app.cli.bench as bench_package
 from app.cli.common import discover
 
 
@@ -16,5 +17,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                    description="Benchmarks. Each prints its figures; add --json "
                                    "where offered for machine-readable output.")
     sub = parser.add_subparsers(dest="bench_command", metavar="BENCHMARK", required=True)
-    for module in discover(cli_package, "bench_"):
+    for module in discover(bench_package, ""):
         module.register(sub)

@@ -58,7 +58,7 @@ def run_camera(args: argparse.Namespace) -> int:
     from pipeline.calibration.charuco import calibrate_camera, render_view, standard_views
     from pipeline.calibration.model import load_or_new
     from pipeline.errors import LumistageError
-    from pipeline.rig import load_rig
+    from pipeline.physics.rig import load_rig
 
     rig = load_rig(args.rig)
     spec = _board(args.board)

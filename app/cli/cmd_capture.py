@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.acquisition.session import Session
     from pipeline.acquisition.setup import CameraSpec, model_patterns, open_capture_rig
     from pipeline.errors import LumistageError
-    from pipeline.rig import load_rig
+    from pipeline.physics.rig import load_rig
 
     out = Path(args.out)
     sample_maps = None

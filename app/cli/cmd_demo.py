@@ -11,7 +11,8 @@ DEFAULT_SAMPLE, DEFAULT_RESOLUTION, DEFAULT_BINNING = "brushed-metal", 48, 2
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "demo", help="capture, reconstruct and score a built-in sample on the virtual rig",
-        description="On the virtual mini rig: capture a built-in sample under the shipped mini-16 patterns, "
+        description="On the virtual rig (mini, or the paper's kang2018): capture a built-in sample under the "
+        "rig's shipped patterns, "
         "reconstruct it, capture and fit the OLAT ground truth, render all three under novel point and disk "
         "lights and a novel view, and write DIR/report.json (PSNR, SSIM, parameter errors, seconds) and "
         "DIR/comparison.png. An interrupted demo resumes from what DIR holds.")
@@ -19,11 +20,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--sample", default=DEFAULT_SAMPLE,
                    help=f"built-in sample (brushed-metal, glossy-checker, leather, woven-fabric) or maps "
                    f"folder (default {DEFAULT_SAMPLE})")
-    p.add_argument("--model", default="mini-16", help="model name or folder (default mini-16)")
+    p.add_argument("--rig", choices=("mini", "kang2018"), default="mini",
+                   help="mini (640 LEDs, mini-16, OLAT over all LEDs) or kang2018 (the paper's 10,240 LEDs, "
+                   "kang2018-32, OLAT over the 2,560 LEDs of kang2018-gt); default mini")
+    p.add_argument("--model", default=None, help="model name or folder (default: the rig's shipped model)")
+    p.add_argument("--decode", choices=("luminance", "rgb"), default=None,
+                   help="decode mode of the reconstruction (default: reconstruct's)")
     p.add_argument("--resolution", type=int, default=DEFAULT_RESOLUTION,
                    help=f"texels per side of the sample maps (default {DEFAULT_RESOLUTION})")
-    p.add_argument("--binning", type=int, default=DEFAULT_BINNING,
-                   help=f"virtual camera binning (default {DEFAULT_BINNING})")
+    p.add_argument("--binning", type=int, default=None,
+                   help=f"virtual camera binning (default {DEFAULT_BINNING} on mini, 20 on kang2018)")
     p.add_argument("--seed", type=int, default=0, help="camera noise seed")
     p.add_argument("--device-torch", dest="torch_device", default="auto",
                    help="torch device: auto (CUDA when present), cpu, cuda")
@@ -34,8 +40,9 @@ def run(args: argparse.Namespace) -> int:
     from app.cli.common import torch_device
     from pipeline.demo import run_demo_steps
 
-    for ev in run_demo_steps(args.out, args.sample, model=args.model, resolution=args.resolution,
-                             binning=args.binning, seed=args.seed, device=torch_device(args.torch_device)):
+    for ev in run_demo_steps(args.out, args.sample, rig=args.rig, model=args.model,
+                             resolution=args.resolution, binning=args.binning, seed=args.seed,
+                             device=torch_device(args.torch_device), decode=args.decode):
         per_image = ev.message.startswith(("image ", "reading image"))
         if not per_image or ev.done == ev.total or ev.done % 100 == 0:
             print(f"[{ev.stage}] {ev.done}/{ev.total} {ev.message}", flush=True)

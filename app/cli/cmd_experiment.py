@@ -34,12 +34,30 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--out", required=True, help="folder for the maps of every setting")
     r.add_argument("--json", action="store_true", help="print the table as JSON")
     r.set_defaults(func=run_refine_noise)
+    d = sub.add_parser("decode-modes", help="luminance (one decode per pixel) against RGB decode",
+                       description="Reconstruct the sessions of finished `lumistage demo` folders with "
+                       "each decode mode, with and without refinement, and print time, mean PSNR and SSIM "
+                       "of the demo's novel renders (docs/reconstruction.md).")
+    d.add_argument("demo_dirs", nargs="+", help="demo output folders")
+    d.add_argument("--out", required=True, help="folder for the maps of every setting")
+    d.add_argument("--json", action="store_true", help="print the table as JSON")
+    d.set_defaults(func=run_decode_modes)
+
+
+def run_decode_modes(args: argparse.Namespace) -> int:
+    from app.cli.common import print_json
+    from pipeline.experiments.decode_modes import compare_decode_modes
+
+    table = compare_decode_modes(args.demo_dirs, args.out, log=lambda s: print(s, flush=True))
+    if args.json:
+        print_json(table)
+    return 0
 
 
 def run_refine_noise(args: argparse.Namespace) -> int:
     from app.cli.common import print_json
     from pipeline.errors import LumistageError
-    from pipeline.refine_sweep import sweep
+    from pipeline.experiments.refine_noise import sweep
 
     try:
         noises = [float(v) for v in args.noise.split(",")]
@@ -55,9 +73,9 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from pipeline.errors import LumistageError
+    from pipeline.experiments.ldae_figures import figures
     from pipeline.ldae.config import TrainConfig
-    from pipeline.ldae.experiments import figures
-    from pipeline.rig import load_rig
+    from pipeline.physics.rig import load_rig
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -74,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     base.validate("command line")
     result = figures(rig, args.out, base, counts, args.main, args.kappa_in_loop, args.samples,
                      log=lambda s: print(s, flush=True))
-    from pipeline.ldae.experiments import markdown
+    from pipeline.experiments.ldae_figures import markdown
 
     print(markdown(result))
     return 0

@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.fit import FitFlags, fit_lumitexels
     from pipeline.fit.fitter import check_inputs
     from pipeline.fit.io import save_params
-    from pipeline.rig import load_rig
+    from pipeline.physics.rig import load_rig
 
     rig = load_rig(args.rig)
     out = output_path(args.out, (".npz",))

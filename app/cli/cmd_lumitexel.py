@@ -56,8 +56,8 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from app.cli.common import output_path
-    from pipeline.lumitexel import RigTensors, render_lumitexels
-    from pipeline.rig import load_rig
+    from pipeline.physics.lumitexel import RigTensors, render_lumitexels
+    from pipeline.physics.rig import load_rig
 
     rig = load_rig(args.rig)
     path = Path(args.points)

@@ -16,7 +16,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from pipeline.svbrdf import load_maps
+    from pipeline.maps.svbrdf import load_maps
 
     load_maps(Path(args.maps))  # a bad folder is one clear line before any window opens
     from app.studio.application import run_studio

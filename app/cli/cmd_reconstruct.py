@@ -7,6 +7,8 @@ import argparse
 # pipeline.reconstruct's and pipeline.fit.refine's, repeated so that `--help` does not import torch
 DEFAULT_CHUNK_PIXELS = 2048
 DEFAULT_NOISE = 0.01
+DECODE_MODES = ("luminance", "rgb")
+DEFAULT_DECODE = "rgb"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -30,6 +32,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--noise", type=float, default=DEFAULT_NOISE,
                    help="relative noise of the measurements, where the refinement stops "
                    f"(default {DEFAULT_NOISE})")
+    p.add_argument("--decode", choices=DECODE_MODES, default=DEFAULT_DECODE,
+                   help="luminance: decode each pixel once and take its colour from the photographs; "
+                   f"rgb: decode each colour channel (default {DEFAULT_DECODE})")
     p.add_argument("--restart", action="store_true", help="discard saved partial results and start over")
     p.add_argument("--device-torch", dest="torch_device", default="auto",
                    help="torch device: auto (CUDA when present), cpu, cuda")
@@ -42,6 +47,6 @@ def run(args: argparse.Namespace) -> int:
 
     for ev in reconstruct_steps(args.session, args.out, device=torch_device(args.torch_device),
                                 chunk_pixels=args.chunk, resume=not args.restart, resolution=args.resolution,
-                                refine=args.refine, noise=args.noise):
+                                refine=args.refine, noise=args.noise, decode=args.decode):
         print(f"[{ev.stage} {ev.done}/{ev.total}] {ev.message}", flush=True)
     return 0

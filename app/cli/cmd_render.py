@@ -25,9 +25,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.cli.common import output_path
     from pipeline.exr import write_exr
-    from pipeline.layout_image import write_png
-    from pipeline.render import display_image, parse_light, parse_vec3, render_maps
-    from pipeline.svbrdf import load_maps
+    from pipeline.maps.render import display_image, parse_light, parse_vec3, render_maps
+    from pipeline.maps.svbrdf import load_maps
+    from pipeline.physics.layout_image import write_png
 
     light = parse_light(args.light)
     view = parse_vec3(args.view, "--view")

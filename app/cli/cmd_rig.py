@@ -28,7 +28,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_info(args: argparse.Namespace) -> int:
     from app.cli.common import print_json
-    from pipeline.rig import load_rig
+    from pipeline.physics.rig import load_rig
 
     rig = load_rig(args.rig)
     summary = rig.summary()
@@ -51,7 +51,7 @@ def run_export(args: argparse.Namespace) -> int:
     import numpy as np
 
     from app.cli.common import output_path
-    from pipeline.rig import load_rig
+    from pipeline.physics.rig import load_rig
 
     rig = load_rig(args.rig)
     out = output_path(args.out, (".npz",))
@@ -64,8 +64,8 @@ def run_export(args: argparse.Namespace) -> int:
 
 def run_show(args: argparse.Namespace) -> int:
     from app.cli.common import output_path
-    from pipeline.layout_image import rig_overview_image, write_png
-    from pipeline.rig import load_rig
+    from pipeline.physics.layout_image import rig_overview_image, write_png
+    from pipeline.physics.rig import load_rig
 
     rig = load_rig(args.rig)
     out = output_path(args.out, (".png",))

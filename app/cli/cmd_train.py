@@ -22,7 +22,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, help="learning rate (default 1e-4)")
     p.add_argument("--lr-final", type=float, help="learning rate of the last phase (default 1e-6)")
     p.add_argument("--lr-drop", type=float, help="fraction of steps before the drop (default 5/6)")
-    p.add_argument("--widths", help="10 comma-separated hidden widths (default: by rig size)")
+    p.add_argument("--widths", help="decoder widths: a preset (paper, wide, compact, tiny; docs/ldae.md) "
+                   "or 10 comma-separated hidden widths (default: by rig size)")
+    p.add_argument("--weights-storage", choices=("float32", "float16"),
+                   help="how saved models store the decoder weights (default float32; float16 "
+                   "halves the file, computation stays float32)")
+    p.add_argument("--mixed-precision", action=argparse.BooleanOptionalAction, default=True,
+                   help="bfloat16 autocast of the forward pass on CUDA (default on; no effect on the CPU)")
     p.add_argument("--seed", type=int, default=0, help="seed of the training stream and init")
     p.add_argument("--validation-size", type=int, help="held-out lumitexels (default 10000)")
     p.add_argument("--validate-every", type=int, help="steps between validations (default 2000)")
@@ -49,7 +55,10 @@ def config_from_args(args: argparse.Namespace):
 
     cfg = TrainConfig(rig=args.rig, num_patterns=args.patterns, seed=args.seed, encoder=args.encoder,
                       quantize_in_loop=args.quantize_in_loop, noise_in_loop=args.noise_in_loop,
-                      distribution=args.distribution, device=args.torch_device)
+                      distribution=args.distribution, device=args.torch_device,
+                      mixed_precision=args.mixed_precision)
+    if args.weights_storage:
+        cfg.weights_storage = args.weights_storage
     for attr, name in (("steps", "steps"), ("batch", "batch_size"), ("lr", "lr"),
                        ("lr_final", "lr_final"), ("lr_drop", "lr_drop_fraction"),
                        ("validation_size", "validation_size"), ("validate_every", "validate_every"),
@@ -58,11 +67,12 @@ def config_from_args(args: argparse.Namespace):
         if value is not None:
             setattr(cfg, name, value)
     if args.widths:
+        from pipeline.ldae.model import parse_widths
+
         try:
-            cfg.hidden_widths = [int(v) for v in args.widths.split(",")]
-        except ValueError:
-            raise LumistageError(f"--widths: expected comma-separated integers, got {args.widths!r}"
-                                 ) from None
+            cfg.hidden_widths = list(parse_widths(args.widths))
+        except ValueError as exc:
+            raise LumistageError(f"--widths: {exc}") from None
     cfg.validate("command line")
     return cfg
 

@@ -26,7 +26,7 @@ def run_serve(args: argparse.Namespace) -> int:
 
     from pipeline.device import start_virtual_controller
     from pipeline.errors import LumistageError
-    from pipeline.rig import load_rig
+    from pipeline.physics.rig import load_rig
 
     if not 0 <= args.port <= 65535:
         raise LumistageError(f"--port: {args.port} is not a TCP port (0..65535)")

@@ -33,8 +33,10 @@ def run_studio(maps: str | None = None, connect_virtual: bool = True) -> int:
     """Open the window (straight into Preview when ``maps`` is given) and run the event loop."""
     from pathlib import Path
 
+    from app.studio.display import require_display
     from app.studio.main_window import MainWindow
 
+    require_display()
     app = qt_app()
     window = MainWindow(connect_virtual=connect_virtual)
     window.show()

@@ -41,9 +41,9 @@ LOGGERS = ("lumistage", "pipeline")  # the studio's and the pipeline's loggers
 # Imported once on a worker right after the window opens: importing torch and the pipeline
 # stages takes seconds of Python, and doing it during the first capture or reconstruction
 # would hold the interpreter (and its import lock) while the user watches a progress bar.
-WARM_UP_MODULES = ("torch", "pipeline.lumitexel", "pipeline.ldae.modelio", "pipeline.acquisition.capture",
-                   "pipeline.acquisition.virtual_camera", "pipeline.reconstruct", "pipeline.render",
-                   "pipeline.metrics", "pipeline.export")
+WARM_UP_MODULES = ("torch", "pipeline.physics.lumitexel", "pipeline.ldae.modelio",
+                   "pipeline.acquisition.capture", "pipeline.acquisition.virtual_camera",
+                   "pipeline.reconstruct", "pipeline.maps.render", "pipeline.maps.metrics", "pipeline.export")
 
 
 def warm_up(token) -> list[str]:

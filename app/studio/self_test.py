@@ -153,6 +153,9 @@ def run_self_test(out_dir: str, binning: int = 4, all_renders: bool = True) -> i
 
     shutil.rmtree(out / "sessions", ignore_errors=True)
 
+    from app.studio.display import offscreen_when_headless
+
+    offscreen_when_headless()  # a self-test needs no screen (Qt's offscreen platform, GL by EGL)
     from app.studio.application import qt_app
     from app.studio.main_window import MainWindow
     from app.studio.settings import Settings

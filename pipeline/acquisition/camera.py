@@ -4,7 +4,8 @@ A camera delivers raw sensor counts on a 12-bit scale (0 .. 4095) as float32 (H,
 linear in scene radiance except where the backend says otherwise. ``counts_per_unit_s``
 is the radiometric factor: counts per second of exposure per unit of lumitexel radiance
 at the current gain, so ``counts / (exposure_s * counts_per_unit_s)`` is in lumitexel
-units. Backends raise ``DeviceError`` on a timeout or a lost camera.
+units. Backends raise ``DeviceError`` on a timeout or a lost camera. This module holds only the
+interface: the backends import it, never the other way round.
 """
 
 from __future__ import annotations
@@ -34,15 +35,3 @@ class Camera(Protocol):
 
     def close(self) -> None: ...
 
-
-def __getattr__(name: str) -> Any:
-    """``OpenCvCamera`` and ``VirtualCamera`` are importable from here too (loaded on first use)."""
-    if name == "OpenCvCamera":
-        from pipeline.acquisition.opencv_camera import OpenCvCamera
-
-        return OpenCvCamera
-    if name == "VirtualCamera":
-        from pipeline.acquisition.virtual_camera import VirtualCamera
-
-        return VirtualCamera
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

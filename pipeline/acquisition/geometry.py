@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import FileFormatError, LumistageError
-from pipeline.rig import Camera, SampleRegion
+from pipeline.physics.rig import Camera, SampleRegion
 
 DEFAULT_REGION = SampleRegion(center=(0.0, 0.0), size=(120.0, 120.0))
 

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.brdf import ALPHA_MAX, ALPHA_MIN
 from pipeline.errors import LumistageError
-from pipeline.svbrdf import SvbrdfMaps, load_maps
+from pipeline.maps.svbrdf import SvbrdfMaps, load_maps
+from pipeline.physics.brdf import ALPHA_MAX, ALPHA_MIN
 
 EXTENT_MM = (-60.0, -60.0, 60.0, 60.0)
 SAMPLE_NAMES = ("brushed-metal", "glossy-checker", "leather", "woven-fabric")
@@ -216,7 +216,7 @@ def builtin_sample(name: str, resolution: int = 256) -> SvbrdfMaps:
 
 
 def load_sample(name_or_folder: str | Path, resolution: int = 256) -> SvbrdfMaps:
-    """A built-in sample by name, or an SVBRDF maps folder (pipeline.svbrdf format)."""
+    """A built-in sample by name, or an SVBRDF maps folder (pipeline.maps.svbrdf format)."""
     text = str(name_or_folder)
     if text in _BUILDERS:
         return builtin_sample(text, resolution)

@@ -35,8 +35,8 @@ from pipeline.fileio import (
     sha256_file,
     utc_now,
 )
-from pipeline.rig import Rig, SampleRegion, load_rig
-from pipeline.svbrdf import SvbrdfMaps, load_maps, save_maps
+from pipeline.maps.svbrdf import SvbrdfMaps, load_maps, save_maps
+from pipeline.physics.rig import Rig, SampleRegion, load_rig
 
 SESSION_FORMAT = "lumistage-session"
 SESSION_VERSION = 1

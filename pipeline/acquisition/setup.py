@@ -16,8 +16,8 @@ from typing import Any
 
 from pipeline.acquisition.camera import Camera
 from pipeline.errors import LumistageError
-from pipeline.rig import Rig
-from pipeline.svbrdf import SvbrdfMaps
+from pipeline.maps.svbrdf import SvbrdfMaps
+from pipeline.physics.rig import Rig
 
 
 @dataclass

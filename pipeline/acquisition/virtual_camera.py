@@ -1,7 +1,7 @@
 """The virtual camera: photographs a synthetic SVBRDF sample under the LEDs currently shown.
 
 Eq. 3 is linear in the LED intensities, so each pixel's lumitexel bases (diffuse and
-specular per unit albedo, ``pipeline.lumitexel.lumitexel_terms``) are computed once; an
+specular per unit albedo, ``pipeline.physics.lumitexel.lumitexel_terms``) are computed once; an
 image under any LED state I is then ``rho_d,ch (Md I) + rho_s,ch (Ms I)`` per channel.
 Each pixel shows the sample texel its centre ray hits (nearest texel); rays that miss the
 sample's extent see black. The sensor model: electrons = radiance x exposure x
@@ -25,8 +25,8 @@ import numpy as np
 from pipeline.acquisition.camera import FULL_SCALE
 from pipeline.acquisition.geometry import PinholeCamera
 from pipeline.errors import DeviceError, LumistageError
-from pipeline.rig import Rig
-from pipeline.svbrdf import SvbrdfMaps
+from pipeline.maps.svbrdf import SvbrdfMaps
+from pipeline.physics.rig import Rig
 
 BASIS_BUDGET_BYTES = 1 << 31
 
@@ -63,7 +63,7 @@ class VirtualCamera:
                  realtime: bool = False) -> None:
         import torch
 
-        from pipeline.lumitexel import RigTensors, lumitexel_terms
+        from pipeline.physics.lumitexel import RigTensors, lumitexel_terms
 
         if binning < 1:
             raise LumistageError(f"camera binning must be >= 1, got {binning}")

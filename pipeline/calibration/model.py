@@ -21,7 +21,7 @@ import numpy as np
 from pipeline.acquisition.geometry import PinholeCamera
 from pipeline.errors import FileFormatError, LumistageError
 from pipeline.fileio import atomic_write_json, read_json, utc_now
-from pipeline.rig import Rig, rig_from_dict
+from pipeline.physics.rig import Rig, rig_from_dict
 
 CALIBRATION_FORMAT = "lumistage-calibration"
 CALIBRATION_VERSION = 1

@@ -24,14 +24,14 @@ import numpy as np
 from pipeline.acquisition.samples import CHECKER_PATCH_MM, colorchecker_patch_centers, colorchecker_reference
 from pipeline.acquisition.session import Session
 from pipeline.errors import LumistageError
-from pipeline.rig import Rig
+from pipeline.physics.rig import Rig
 
 
 def diffuse_basis(rig: Rig, positions: np.ndarray) -> np.ndarray:
     """Md (N, c): the diffuse lumitexel per unit albedo of flat points (normal +z) at ``positions``."""
     import torch
 
-    from pipeline.lumitexel import RigTensors, diffuse_terms
+    from pipeline.physics.lumitexel import RigTensors, diffuse_terms
 
     rt = RigTensors.from_rig(rig, "cpu", torch.float64)
     pos = torch.as_tensor(np.asarray(positions, np.float64))

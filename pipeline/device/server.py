@@ -21,7 +21,7 @@ from pipeline.device.virtual import DEFAULT_SLOTS, FIRMWARE, VirtualLedControlle
 from pipeline.errors import DeviceError
 
 if TYPE_CHECKING:
-    from pipeline.rig import Rig
+    from pipeline.physics.rig import Rig
 
 log = logging.getLogger(__name__)
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from pipeline.errors import LumistageError
-from pipeline.svbrdf import SvbrdfMaps
+from pipeline.maps.svbrdf import SvbrdfMaps
 
 FORMATS = ("gltf", "mtlx", "textures")
 SUFFIXES = {"gltf": (".gltf", ".glb"), "mtlx": (".mtlx",), "textures": ("",)}

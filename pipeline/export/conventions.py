@@ -44,7 +44,7 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 def bitangent(normal: np.ndarray, tangent: np.ndarray) -> np.ndarray:
-    """b = n × t with t re-orthogonalised against n, as pipeline.brdf.local_frame does."""
+    """b = n × t with t re-orthogonalised against n, as pipeline.physics.brdf.local_frame does."""
     n = _unit(normal)
     t = _unit(tangent - np.sum(tangent * n, axis=-1, keepdims=True) * n)
     return np.cross(n, t)

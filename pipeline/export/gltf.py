@@ -39,7 +39,7 @@ from pipeline.export.conventions import (
     srgb_to_linear,
 )
 from pipeline.export.images import decode_png, encode_png, write_bytes_atomic
-from pipeline.svbrdf import SvbrdfMaps
+from pipeline.maps.svbrdf import SvbrdfMaps
 
 EXTENSIONS = ["KHR_materials_anisotropy", "KHR_materials_specular"]
 TEXTURES = ["base_color", "metallic_roughness", "normal", "anisotropy", "specular"]

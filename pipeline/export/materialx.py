@@ -34,7 +34,7 @@ from pipeline.export.conventions import (
 )
 from pipeline.export.images import write_bytes_atomic
 from pipeline.exr import read_exr, write_exr
-from pipeline.svbrdf import SvbrdfMaps
+from pipeline.maps.svbrdf import SvbrdfMaps
 
 MTLX_VERSION = "1.39"
 IOR = 1.5

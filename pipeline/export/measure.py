@@ -1,6 +1,6 @@
 """What an export changes, measured with the renderer.
 
-Two comparisons per export, each against ``pipeline.render.render_maps`` of the source maps
+Two comparisons per export, each against ``pipeline.maps.render.render_maps`` of the source maps
 under a fixed set of point lights and views (STANDARD_SETUPS, mm, lights of default power):
 
 * ``roundtrip``: the exported files read back (the exact inverse of the mapping) and rendered
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.svbrdf import SvbrdfMaps
+from pipeline.maps.svbrdf import SvbrdfMaps
 
 # (light position, view position), mm: the rig's camera with the mirror light, the camera with
 # a light overhead, from the side and low (grazing), and a view from straight above.
@@ -41,7 +41,7 @@ Shader = Callable[..., np.ndarray]
 
 def render_reference(maps: SvbrdfMaps, light: tuple[float, float, float],
                      view: tuple[float, float, float]) -> np.ndarray:
-    from pipeline.render import PointLight, render_maps
+    from pipeline.maps.render import PointLight, render_maps
 
     return render_maps(maps, PointLight(light), view, dtype=_float64())
 
@@ -53,7 +53,7 @@ def _float64() -> Any:
 
 
 def _shader_of(shade: Shader, geometric: bool) -> Callable[[SvbrdfMaps, tuple, tuple], np.ndarray]:
-    from pipeline.render import default_power
+    from pipeline.maps.render import default_power
 
     def run(maps: SvbrdfMaps, light: tuple, view: tuple) -> np.ndarray:
         return shade(maps, np.asarray(light, float), default_power(np.asarray(light, float)),

@@ -12,7 +12,7 @@
 
 Both take Lumistage maps whose (normal, tangent, αx, αy, ρd, ρs) are what the target file
 encodes (the importers of gltf.py and materialx.py) and return (H, W, 3) radiance for point
-lights, in the same units as pipeline.render.render_maps.
+lights, in the same units as pipeline.maps.render.render_maps.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import math
 import numpy as np
 
 from pipeline.export.conventions import F0_DIELECTRIC, axis_angle, axis_from_angle, gltf_specular
-from pipeline.svbrdf import SvbrdfMaps
+from pipeline.maps.svbrdf import SvbrdfMaps
 
 _EPS = 1e-12
 

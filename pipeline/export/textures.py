@@ -27,7 +27,7 @@ from pipeline.errors import FileFormatError, LumistageError
 from pipeline.export.conventions import linear_to_srgb, srgb_to_linear
 from pipeline.export.images import read_png, write_bytes_atomic, write_png
 from pipeline.exr import read_exr, write_exr
-from pipeline.svbrdf import SvbrdfMaps
+from pipeline.maps.svbrdf import SvbrdfMaps
 
 TEXTURE_SET_FORMAT = "lumistage-texture-set"
 TEXTURE_SET_VERSION = 1

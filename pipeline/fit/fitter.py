@@ -18,21 +18,18 @@ import numpy as np
 import torch
 
 from pipeline.errors import CancelledError, LumistageError
+from pipeline.fit.engines import FitEngine, select_engine
 from pipeline.fit.flags import FitFlags
 from pipeline.fit.lm import LmSettings, LmState, initial_state, levenberg_marquardt
 from pipeline.fit.model import PointGeometry, Terms, evaluate, point_geometry
 from pipeline.fit.nnls import gram, nnls2
-from pipeline.fit.problem import uses_kernels
 from pipeline.fit.start import frame_from, ranked_starts
-from pipeline.lumitexel import RigTensors
-from pipeline.rig import Rig
+from pipeline.physics.lumitexel import RigTensors
+from pipeline.physics.rig import Rig
 
 DEFAULT_ALPHA = 0.1  # roughness reported for points that are not fitted (DARK, FEW_SAMPLES)
-# points x LEDs evaluated at once by the torch model: ~200 MB of temporaries
+# points x LEDs evaluated at once by the torch model in the colour pass: ~200 MB of temporaries
 CHUNK_ELEMENTS = 1 << 20
-# points x LEDs fitted together when the fused kernels evaluate LM (they keep only the
-# ~36 bytes of geometry per entry, ~150 MB): bigger batches, fewer LM iterations in all
-FUSED_CHUNK_ELEMENTS = 1 << 22
 DARK_RATIO = 1e-3  # darker than a flat ρd = 0.001 diffuse point at the same place: DARK
 NO_SPECULAR_SHARE = 1e-3
 GRAZING_COS = 0.1
@@ -149,8 +146,8 @@ def _slices(n: int, num_leds: int) -> list[slice]:
     return [slice(a, min(n, a + step)) for a in range(0, n, step)]
 
 
-def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings: LmSettings,
-               saturation: float | None, cancel: Callable[[], bool] | None,
+def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor,
+               settings: LmSettings, saturation: float | None, cancel: Callable[[], bool] | None,
                coarse: torch.Tensor | None = None) -> FitResult:
     n_pts, dt, dev = rgb.shape[0], rgb.dtype, rgb.device
     weight, saturated, invalid = _entry_weights(rgb, saturation)
@@ -178,7 +175,7 @@ def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings
     if fit_idx.numel():
         sub_geo = geo.select(fit_idx) if fit_idx.numel() < n_pts else geo
         sub_y = grey[fit_idx]
-        state = _fit_grey(sub_geo, sub_y, settings, cancel, coarse)
+        state = _fit_grey(engine, sub_geo, sub_y, settings, cancel, coarse)
         del sub_geo
         frame[fit_idx] = state.frame
         ax[fit_idx] = torch.exp(state.log_ax)
@@ -216,7 +213,7 @@ def _fit_chunk(rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor, settings
     )
 
 
-def _fit_grey(geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
+def _fit_grey(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
               cancel: Callable[[], bool] | None, coarse: torch.Tensor | None = None) -> LmState:
     """LM from the best start; points left with a poor fit retry from their other starts.
 
@@ -225,42 +222,43 @@ def _fit_grey(geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
     retries go the same way.
     """
     if coarse is None:
-        starts = ranked_starts(geo, y, settings)
-        state = levenberg_marquardt(geo, y, starts[0], settings, cancel)
-        return _retry_poor(geo, y, state, starts[1:], settings, cancel, None)
-    cstarts = ranked_starts(geo.leds(coarse), y[:, coarse], settings)
-    state = _coarse_to_fine(geo, y, cstarts[0], settings, cancel, coarse)
-    return _retry_poor(geo, y, state, cstarts[1:], settings, cancel, coarse)
+        starts = ranked_starts(geo, y, settings, engine=engine)
+        state = levenberg_marquardt(geo, y, starts[0], settings, cancel, engine=engine)
+        return _retry_poor(engine, geo, y, state, starts[1:], settings, cancel, None)
+    cstarts = ranked_starts(geo.leds(coarse), y[:, coarse], settings, engine=engine)
+    state = _coarse_to_fine(engine, geo, y, cstarts[0], settings, cancel, coarse)
+    return _retry_poor(engine, geo, y, state, cstarts[1:], settings, cancel, coarse)
 
 
-def _on_all_leds(geo: PointGeometry, y: torch.Tensor, coarse_state: LmState) -> LmState:
+def _on_all_leds(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, coarse_state: LmState) -> LmState:
     """A coarse state's frame and roughness with albedos and cost on all LEDs."""
     return initial_state(geo, y, coarse_state.frame, torch.exp(coarse_state.log_ax),
-                         torch.exp(coarse_state.log_ay))
+                         torch.exp(coarse_state.log_ay), engine=engine)
 
 
 def first_start(rig: Rig, geo: PointGeometry, y: torch.Tensor, settings: LmSettings) -> LmState:
     """The start the fitter's main LM run begins from, on all LEDs (the benchmark gives it
     to scipy): the best candidate, chosen on the coarse LEDs where the rig has them."""
+    engine = select_engine(y.device)
     sub = coarse_leds(rig)
     if sub is None:
-        return ranked_starts(geo, y, settings)[0]
+        return ranked_starts(geo, y, settings, engine=engine)[0]
     idx = torch.as_tensor(sub, device=y.device)
-    s0 = ranked_starts(geo.leds(idx), y[:, idx], settings)[0]
-    return _on_all_leds(geo, y, s0)
+    s0 = ranked_starts(geo.leds(idx), y[:, idx], settings, engine=engine)[0]
+    return _on_all_leds(engine, geo, y, s0)
 
 
-def _coarse_to_fine(geo: PointGeometry, y: torch.Tensor, start: LmState, settings: LmSettings,
-                    cancel: Callable[[], bool] | None, coarse: torch.Tensor) -> LmState:
+def _coarse_to_fine(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, start: LmState,
+                    settings: LmSettings, cancel: Callable[[], bool] | None, coarse: torch.Tensor) -> LmState:
     """LM on the coarse LEDs from ``start`` (a coarse state), then on all LEDs."""
-    cs = levenberg_marquardt(geo.leds(coarse), y[:, coarse], start, settings, cancel)
-    state = _on_all_leds(geo, y, cs)
+    cs = levenberg_marquardt(geo.leds(coarse), y[:, coarse], start, settings, cancel, engine=engine)
+    state = _on_all_leds(engine, geo, y, cs)
     state.iterations = cs.iterations
-    return levenberg_marquardt(geo, y, state, settings, cancel)
+    return levenberg_marquardt(geo, y, state, settings, cancel, engine=engine)
 
 
-def _retry_poor(geo: PointGeometry, y: torch.Tensor, state: LmState, alternatives: list[LmState],
-                settings: LmSettings, cancel: Callable[[], bool] | None,
+def _retry_poor(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, state: LmState,
+                alternatives: list[LmState], settings: LmSettings, cancel: Callable[[], bool] | None,
                 coarse: torch.Tensor | None) -> LmState:
     """Points whose fit is poor try every alternative start; each keeps its best result."""
     norm = torch.linalg.vector_norm(y, dim=-1)
@@ -276,16 +274,17 @@ def _retry_poor(geo: PointGeometry, y: torch.Tensor, state: LmState, alternative
     alts = [alt.take(retry) for alt in alternatives]
     stacked = LmState(*(torch.cat([getattr(a, f) for a in alts]) for f in LmState.__dataclass_fields__))
     if coarse is None:
-        cand = levenberg_marquardt(geo.select(rep), y[rep], stacked, settings, cancel)
+        cand = levenberg_marquardt(geo.select(rep), y[rep], stacked, settings, cancel, engine=engine)
     else:
         # coarse LM for every alternative, then all LEDs only for each point's best of them
         sub = geo.select(rep)
-        cs = levenberg_marquardt(sub.leds(coarse), y[rep][:, coarse], stacked, settings, cancel)
-        lifted = _on_all_leds(sub, y[rep], cs)
+        cs = levenberg_marquardt(sub.leds(coarse), y[rep][:, coarse], stacked, settings, cancel,
+                                 engine=engine)
+        lifted = _on_all_leds(engine, sub, y[rep], cs)
         pick = torch.argmin(lifted.cost.view(k, m), dim=0) * m + torch.arange(m, device=y.device)
         best_alt = lifted.take(pick)
         best_alt.iterations = cs.iterations[pick]
-        cand = levenberg_marquardt(geo.select(retry), y[retry], best_alt, settings, cancel)
+        cand = levenberg_marquardt(geo.select(retry), y[retry], best_alt, settings, cancel, engine=engine)
         k = 1
     best = state.take(retry)
     for j in range(k):
@@ -360,8 +359,8 @@ def fit_lumitexels(
     sub = coarse_leds(rig)
     coarse = None if sub is None else torch.as_tensor(sub, device=device)
     n = int(lum.shape[0])
-    fused = uses_kernels(torch.device(device))
-    step = max(16, (FUSED_CHUNK_ELEMENTS if fused else CHUNK_ELEMENTS) // rig.num_leds)
+    engine = select_engine(device)  # the one choice of engine for this fit
+    step = max(16, engine.chunk_elements // rig.num_leds)
     parts = []
     for start in range(0, n, step):
         if cancel is not None and cancel():
@@ -370,7 +369,7 @@ def fit_lumitexels(
         rgb = lum[sl].to(device=device, dtype=dtype)
         rgb = rgb.unsqueeze(1) if rgb.ndim == 2 else rgb
         with torch.no_grad():
-            parts.append(_fit_chunk(rig_t, rgb, pos[sl].to(device=device, dtype=dtype),
+            parts.append(_fit_chunk(engine, rig_t, rgb, pos[sl].to(device=device, dtype=dtype),
                                     settings, saturation, cancel, coarse))
         if progress is not None:
             progress(sl.stop, n)

@@ -1,4 +1,4 @@
-"""A FitResult over an image grid as SVBRDF texture maps (pipeline.svbrdf.SvbrdfMaps).
+"""A FitResult over an image grid as SVBRDF texture maps (pipeline.maps.svbrdf.SvbrdfMaps).
 
 The fitted points are the texels of an H x W grid in row-major order, either all of them
 or, with ``mask``, only the texels where ``mask`` is true (again row-major). Texels
@@ -15,7 +15,7 @@ import numpy as np
 from pipeline.errors import LumistageError
 from pipeline.fit.fitter import DEFAULT_ALPHA, FitResult
 from pipeline.fit.flags import FitFlags
-from pipeline.svbrdf import SvbrdfMaps
+from pipeline.maps.svbrdf import SvbrdfMaps
 
 
 def result_to_maps(result: FitResult, shape: tuple[int, int], extent_mm: tuple[float, float, float, float],

@@ -7,7 +7,7 @@ The parameters then enter only through the local frame (t, b, n) and αx, αy:
 
     m_l = Fl · [ρd/π · max(0, ωi·n) + ρs · D(h) F G1(ωi) G1(ωo) / (4 ωo·n)]
 
-which equals ``pipeline.lumitexel.render_lumitexels`` (the cos θi of Eq. 1 cancels the
+which equals ``pipeline.physics.lumitexel.render_lumitexels`` (the cos θi of Eq. 1 cancels the
 one in the BRDF's denominator). The frame is updated by small rotations δω in its own
 axes (no pole, no singular parameterisation); the derivative of a fixed vector's local
 coordinates v is then ``∂v/∂ω_k = v × e_k``, which makes the Jacobian a few elementwise
@@ -22,9 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from pipeline.brdf import F0
 from pipeline.fit import kernels
-from pipeline.lumitexel import RigTensors, _profile
+from pipeline.physics.brdf import F0
+from pipeline.physics.lumitexel import RigTensors, _profile
 
 _EPS = 1e-12
 NUM_PARAMS = 7  # ω_t, ω_b, ω_n, ln αx, ln αy, ρd, ρs

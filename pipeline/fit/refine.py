@@ -22,14 +22,15 @@ from dataclasses import replace
 import numpy as np
 import torch
 
+from pipeline.fit.engines import select_engine
 from pipeline.fit.fitter import FitResult, canonical, check_positions, colour_albedo
 from pipeline.fit.flags import FitFlags
 from pipeline.fit.lm import LmSettings, initial_state, levenberg_marquardt
 from pipeline.fit.model import evaluate, point_geometry
 from pipeline.fit.problem import project
 from pipeline.fit.start import frame_from
-from pipeline.lumitexel import RigTensors
-from pipeline.rig import Rig
+from pipeline.physics.lumitexel import RigTensors
+from pipeline.physics.rig import Rig
 
 # Stop at the noise level instead of fitting the noise (the discrepancy principle): with
 # 16 measurements a point that keeps going trades a fit to the noise for spurious lobes.
@@ -81,8 +82,9 @@ def refine_with_measurements(
     rgb = b[sel]
     grey = rgb.mean(dim=1)
     with torch.no_grad():
-        state = initial_state(geo, grey, frame, ax, ay, proj)
-        state = levenberg_marquardt(geo, grey, state, settings, cancel, proj)
+        engine = select_engine(device)
+        state = initial_state(geo, grey, frame, ax, ay, proj, engine=engine)
+        state = levenberg_marquardt(geo, grey, state, settings, cancel, proj, engine=engine)
         ax, ay = torch.exp(state.log_ax), torch.exp(state.log_ay)
         rho_d, rho_s, residual = colour_albedo(project(evaluate(geo, state.frame, ax, ay), proj), rgb)
         normal, tangent, ax, ay = canonical(state.frame, ax, ay)

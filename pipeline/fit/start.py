@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import torch
 
+from pipeline.fit.engines import FitEngine
 from pipeline.fit.lm import LmSettings, LmState, initial_state
 from pipeline.fit.model import PointGeometry
 
@@ -19,7 +20,7 @@ START_ALPHAS = (0.012, 0.04, 0.12, 0.35)
 
 
 def perpendicular(normal: torch.Tensor) -> torch.Tensor:
-    """A unit vector ⟂ normal, continuous on the upper hemisphere (as pipeline.synthesis)."""
+    """A unit vector ⟂ normal, continuous on the upper hemisphere (as pipeline.physics.synthesis)."""
     nx, ny, nz = normal.unbind(-1)
     a = 1.0 / (1.0 + nz)
     return torch.stack([1.0 - nx * nx * a, -nx * ny * a, -nx], dim=-1)
@@ -54,7 +55,7 @@ def candidate_normals(geo: PointGeometry, y: torch.Tensor, z_min: float) -> list
 
 
 def ranked_starts(geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
-                  alphas: tuple[float, ...] = START_ALPHAS) -> list[LmState]:
+                  alphas: tuple[float, ...] = START_ALPHAS, engine: FitEngine | None = None) -> list[LmState]:
     """Per candidate normal, its best roughness start; sorted per point, lowest cost first.
 
     Entry 0 is each point's best start; the others are its fall-backs with other normals.
@@ -65,7 +66,7 @@ def ranked_starts(geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
         best: LmState | None = None
         for a in alphas:
             alpha = torch.full((len(geo),), a, dtype=y.dtype, device=y.device)
-            s = initial_state(geo, y, frame, alpha, alpha)
+            s = initial_state(geo, y, frame, alpha, alpha, engine=engine)
             if best is None:
                 best = s
                 continue

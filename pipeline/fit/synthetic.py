@@ -12,9 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from pipeline.lumitexel import RigTensors
-from pipeline.rig import Rig
-from pipeline.synthesis import sample_parameters
+from pipeline.physics.lumitexel import RigTensors
+from pipeline.physics.rig import Rig
+from pipeline.physics.synthesis import sample_parameters
 
 
 @dataclass

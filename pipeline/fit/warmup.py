@@ -19,7 +19,7 @@ def warm_up() -> float:
         return 0.0
     from pipeline.fit import fit_lumitexels
     from pipeline.fit.synthetic import synthetic_set
-    from pipeline.rig import load_rig
+    from pipeline.physics.rig import load_rig
 
     start = time.perf_counter()
     rig = load_rig("mini")

@@ -15,7 +15,7 @@ from pipeline.ldae.config import TrainConfig
 from pipeline.ldae.model import LdaeNet
 from pipeline.ldae.modelio import read_tensors, tensors_to_bytes
 from pipeline.ldae.optim import RmsProp
-from pipeline.rig import Rig
+from pipeline.physics.rig import Rig
 
 CHECKPOINT_FORMAT = "lumistage-ldae-checkpoint"
 CHECKPOINT_VERSION = 1

@@ -44,6 +44,10 @@ class TrainConfig:
     validate_every: int = 2_000
     checkpoint_every: int = 2_000
     device: str = "auto"
+    # how saved models store the decoder's weights ("float16" halves the file; docs/ldae.md)
+    weights_storage: str = "float32"
+    # bfloat16 autocast of the forward pass on CUDA (ignored on the CPU)
+    mixed_precision: bool = True
 
     @property
     def lr_drop_step(self) -> int:
@@ -88,6 +92,8 @@ class TrainConfig:
             ("encoder", self.encoder in ("learned", "pca"), "must be 'learned' or 'pca'"),
             ("noise_in_loop", self.noise_in_loop >= 0, "must be >= 0"),
             ("hidden_widths", len(self.hidden_widths) in (0, 10), "give 10 hidden widths or none"),
+            ("weights_storage", self.weights_storage in ("float32", "float16"),
+             "must be 'float32' or 'float16'"),
         ]
         for name, ok, problem in checks:
             if not ok:

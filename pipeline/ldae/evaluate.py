@@ -22,7 +22,7 @@ import torch
 
 from pipeline.ldae.loss import l_auto_per_sample
 from pipeline.ldae.modelio import LdaeModel
-from pipeline.rig import Rig
+from pipeline.physics.rig import Rig
 
 EVAL_SEED = 2_000_003
 KAPPAS = (0.0, 0.01, 0.02, 0.05, 0.1)
@@ -75,7 +75,7 @@ def strategy_table(patterns_float: torch.Tensor, patterns_q: torch.Tensor, decod
 def evaluate(model: LdaeModel, rig: Rig, baseline: LdaeModel | None = None, samples: int = 10_000,
              seed: int = EVAL_SEED, kappas: tuple[float, ...] = KAPPAS) -> dict[str, Any]:
     """The evaluation document printed by ``lumistage eval --json`` (keys in docs/ldae.md)."""
-    from pipeline.synthesis import fixed_set
+    from pipeline.physics.synthesis import fixed_set
 
     model.check_rig(rig)
     if baseline is not None:

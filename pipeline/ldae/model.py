@@ -26,12 +26,41 @@ KANG2018_WIDTHS = (128, 256, 256, 512, 1024, 2048, 2048, 4096, 4096, 8192)
 MINI_WIDTHS = (64, 128, 128, 256, 256, 256, 512, 512, 512, 512)
 NUM_LAYERS = 11
 LEAKY_SLOPE = 0.2
+# Named hidden widths (`lumistage train --widths NAME`, `bench train`). The last layer
+# always has width c; on the 10,240-LED rig it holds most of the weights (last hidden
+# width x c), so the presets differ mostly there. Chosen by a measured sweep
+# (docs/ldae.md, "Decoder widths for kang2018").
+WIDTH_PRESETS: dict[str, tuple[int, ...]] = {
+    "paper": KANG2018_WIDTHS,
+    "wide": (128, 256, 256, 512, 512, 512, 1024, 1024, 1024, 1024),
+    "compact": MINI_WIDTHS,
+    "tiny": (32, 64, 64, 128, 128, 128, 256, 256, 256, 256),
+}
+
+
+def parse_widths(text: str) -> tuple[int, ...]:
+    """``--widths``: a preset name (``WIDTH_PRESETS``) or 10 comma-separated integers."""
+    name = text.strip().lower()
+    if name in WIDTH_PRESETS:
+        return WIDTH_PRESETS[name]
+    try:
+        widths = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"expected a preset ({', '.join(WIDTH_PRESETS)}) or {NUM_LAYERS - 1} "
+                         f"comma-separated integers, got {text!r}") from None
+    if len(widths) != NUM_LAYERS - 1 or min(widths) < 1:
+        raise ValueError(f"expected {NUM_LAYERS - 1} positive widths, got {text!r}")
+    return widths
 
 
 def default_hidden_widths(num_leds: int) -> tuple[int, ...]:
-    """The 10 hidden widths (the 11th layer has width c) for a rig with c LEDs."""
+    """The 10 hidden widths (the 11th layer has width c) for a rig with c LEDs.
+
+    For the 10,240-LED rig: the ``tiny`` preset, which a CPU trains in hours and which won
+    the equal-budget width sweep (docs/ldae.md); ``--widths paper`` gives the lab's decoder.
+    """
     if num_leds >= 8192:
-        return KANG2018_WIDTHS
+        return WIDTH_PRESETS["tiny"]
     if num_leds <= 1024:
         return MINI_WIDTHS
     # In between (kang2018-gt, 2,560 LEDs): halve the big layers of the paper-rig widths.

@@ -26,8 +26,8 @@ import torch
 from pipeline.errors import FileFormatError, LumistageError
 from pipeline.fileio import atomic_write_bytes, atomic_write_json, load_json_object
 from pipeline.ldae.model import LdaeArchitecture, LdaeNet, quantize_uint8
+from pipeline.physics.rig import Rig
 from pipeline.resources import resource_path
-from pipeline.rig import Rig
 
 MODEL_FORMAT = "lumistage-ldae-model"
 MODEL_VERSION = 1
@@ -65,11 +65,32 @@ def read_tensors(path: Path) -> dict[str, torch.Tensor]:
 # ----------------------------------------------------------------------------- writing
 
 
+WEIGHT_STORAGES = ("float32", "float16")
+
+
+def stored_state(net: LdaeNet, storage: str = "float32") -> dict[str, torch.Tensor]:
+    """The state dict as written: with ``float16``, the decoder's FC weight matrices in half
+    precision (they are nearly all of the bytes); patterns, mean, biases and batch-norm
+    statistics stay float32, so the 8-bit patterns are exactly those trained."""
+    if storage not in WEIGHT_STORAGES:
+        raise LumistageError(f"weights storage must be one of {', '.join(WEIGHT_STORAGES)}, got {storage!r}")
+    state = dict(net.state_dict())
+    if storage == "float16":
+        for key, value in state.items():
+            if key.startswith("decoder.") and key.endswith(".weight") and value.ndim == 2:
+                state[key] = value.half()
+    return state
+
+
 def save_model(folder: str | Path, net: LdaeNet, rig: Rig, *, training: dict[str, Any],
-               step: int, metrics: dict[str, Any], kind: str = "ldae") -> Path:
-    """Write ``net`` as a model folder for ``rig`` (atomic per file; sidecar last)."""
+               step: int, metrics: dict[str, Any], kind: str = "ldae", storage: str = "float32") -> Path:
+    """Write ``net`` as a model folder for ``rig`` (atomic per file; sidecar last).
+
+    ``storage`` ``float16`` halves the file (decoder weights in half precision); loading
+    always computes in float32.
+    """
     folder = Path(folder)
-    state = {k: v for k, v in net.state_dict().items()}
+    state = stored_state(net, storage)
     blob = tensors_to_bytes(state, {"format": MODEL_FORMAT, "version": str(MODEL_VERSION)})
     atomic_write_bytes(folder / WEIGHTS, blob)
     doc = {
@@ -84,7 +105,7 @@ def save_model(folder: str | Path, net: LdaeNet, rig: Rig, *, training: dict[str
         "training": training,
         "step": int(step),
         "metrics": metrics,
-        "weights": {"file": WEIGHTS, "sha256": hashlib.sha256(blob).hexdigest()},
+        "weights": {"file": WEIGHTS, "sha256": hashlib.sha256(blob).hexdigest(), "storage": storage},
         "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     atomic_write_json(folder / SIDECAR, doc)
@@ -194,6 +215,8 @@ def load_net(folder: Path) -> tuple[LdaeNet, dict[str, Any]]:
     doc, state = _load_weights_checked(folder, doc)
     arch = architecture_from_sidecar(doc, folder)
     net = LdaeNet(arch)
+    # float16 storage (decoder weights): computed in float32 like any other model
+    state = {k: v.float() if v.dtype == torch.float16 else v for k, v in state.items()}
     try:
         net.load_state_dict(state, strict=True)
     except RuntimeError as exc:
@@ -301,7 +324,7 @@ def load_model(name_or_path: str | Path, rig: Rig | None = None) -> LdaeModel:
 
 def rig_of_model(model: LdaeModel, rig: str | None = None) -> Rig:
     """The rig a model was made for: ``rig`` if given (checked), else by the model's rig name."""
-    from pipeline.rig import load_rig
+    from pipeline.physics.rig import load_rig
 
     name = rig if rig else str(model.sidecar.get("training", {}).get("rig") or model.rig_name)
     try:

@@ -23,7 +23,7 @@ import numpy as np
 from pipeline.errors import FileFormatError, LumistageError
 from pipeline.fileio import atomic_write_bytes, atomic_write_json, read_json
 from pipeline.ldae.modelio import LdaeModel
-from pipeline.rig import Rig
+from pipeline.physics.rig import Rig
 
 PATTERNS_FORMAT = "lumistage-patterns"
 PATTERNS_VERSION = 1
@@ -32,10 +32,10 @@ PATTERNS_VERSION = 1
 def export_patterns(model: LdaeModel, rig: Rig, folder: str | Path, samples: int = 2000,
                     seed: int = 2_000_003) -> dict[str, Any]:
     """Write the patterns of ``model`` to ``folder``; returns the sidecar document."""
-    from pipeline.layout_image import pattern_image
     from pipeline.ldae.evaluate import l_auto_of
     from pipeline.ldae.plots import png_bytes
-    from pipeline.synthesis import fixed_set
+    from pipeline.physics.layout_image import pattern_image
+    from pipeline.physics.synthesis import fixed_set
 
     model.check_rig(rig)
     out = Path(folder)

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import torch
 
-from pipeline.rig import Rig
-from pipeline.synthesis import LumitexelStream
+from pipeline.physics.rig import Rig
+from pipeline.physics.synthesis import LumitexelStream
 
 
 def principal_components(lumitexels: torch.Tensor, mean: torch.Tensor, k: int) -> torch.Tensor:

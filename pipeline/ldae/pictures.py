@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.rig import Rig
+from pipeline.physics.rig import Rig
 
 
 def lumitexel_image(rig: Rig, m: np.ndarray, vmax: float | None = None, scale: float = 0.6) -> np.ndarray:
     """A lumitexel on the layout, log(1 + m) through the inferno map (same scale as its input)."""
-    from pipeline.layout_image import colormap, layout_image
+    from pipeline.physics.layout_image import colormap, layout_image
 
     v = np.log1p(np.clip(np.asarray(m, dtype=np.float64), 0, None))
     top = np.log1p(vmax) if vmax is not None else max(float(v.max()), 1e-6)
@@ -17,7 +17,7 @@ def lumitexel_image(rig: Rig, m: np.ndarray, vmax: float | None = None, scale: f
 
 
 def pattern_tile(rig: Rig, p: np.ndarray, scale: float = 0.6) -> np.ndarray:
-    from pipeline.layout_image import colormap, layout_image
+    from pipeline.physics.layout_image import colormap, layout_image
 
     return layout_image(rig, colormap(np.asarray(p, dtype=np.float64), 0.0, 1.0), scale=scale)
 

@@ -16,6 +16,7 @@ checkpoint, so an interrupted run resumes where it stopped.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -33,8 +34,8 @@ from pipeline.ldae.loss import l_auto_per_sample, total_loss
 from pipeline.ldae.model import LdaeArchitecture, LdaeNet
 from pipeline.ldae.modelio import atomic_write_bytes, atomic_write_json, save_model
 from pipeline.ldae.optim import RmsProp
-from pipeline.rig import Rig, load_rig
-from pipeline.synthesis import LumitexelStream, fixed_set
+from pipeline.physics.rig import Rig, load_rig
+from pipeline.physics.synthesis import LumitexelStream, fixed_set
 
 
 @dataclass
@@ -72,6 +73,15 @@ def resolve_device(name: str) -> torch.device:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise LumistageError("CUDA was asked for but no CUDA device is available")
     return torch.device(name)
+
+
+def training_autocast(device: torch.device, mixed_precision: bool) -> contextlib.AbstractContextManager:
+    """bfloat16 autocast of the forward pass on CUDA (tensor cores; same exponent range as
+    float32, so no loss scaling); the loss is computed in float32. A no-op on the CPU, where
+    bfloat16 matmuls are not faster on the machines this was measured on."""
+    if mixed_precision and device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
 
 
 def estimate_mean(rig: Rig, config: TrainConfig, device: torch.device) -> torch.Tensor:
@@ -235,6 +245,7 @@ def train(
             f.write(json.dumps(row) + "\n")
 
     net.train()
+    autocast = training_autocast(device, config.mixed_precision)
     window_loss, window_auto, window_n = 0.0, 0.0, 0
     t_start, step_start = time.perf_counter(), step
     try:
@@ -245,9 +256,10 @@ def train(
             for group in optimizer.param_groups:
                 group["lr"] = lr
             _, x = stream.next_batch()
-            decoded = net(x, quantize=config.quantize_in_loop, kappa=config.noise_in_loop,
-                          generator=noise_gen)
-            loss, la = total_loss(decoded, x, learned, config.barrier_lambda, config.barrier_epsilon)
+            with autocast:
+                decoded = net(x, quantize=config.quantize_in_loop, kappa=config.noise_in_loop,
+                              generator=noise_gen)
+            loss, la = total_loss(decoded.float(), x, learned, config.barrier_lambda, config.barrier_epsilon)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -280,7 +292,7 @@ def train(
                     kind = "pca" if config.encoder == "pca" else "ldae"
                     for folder in [run / "model", *exports]:
                         save_model(folder, net, rig, training=config.to_json(), step=step,
-                                   metrics=metrics, kind=kind)
+                                   metrics=metrics, kind=kind, storage=config.weights_storage)
                 log({"kind": "validation", "step": step, **metrics, "best": is_best,
                      "time_utc": time.time()})
                 write_loss_plot(run / "loss.png", history)

@@ -50,7 +50,7 @@ def default_output(fid: str, maps_folder: Path) -> Path:
 def export_job(_token, maps_folder: Path, fid: str, out: Path):
     """Worker job: ``pipeline.export.export_maps``; returns the main file and what was written."""
     import pipeline.export as ex
-    from pipeline.svbrdf import load_maps
+    from pipeline.maps.svbrdf import load_maps
 
     if not hasattr(ex, "export_maps"):
         raise MissingPartError("Export is not available in this build: "

@@ -2,9 +2,9 @@
 
 The viewport is ``widgets.relight_view.RelightView`` (moderngl, the pipeline's BRDF). When the
 session has ground-truth maps (a virtual capture) the comparison renders both with
-``pipeline.render.render_maps`` under the demo's novel lights and view (``pipeline.demo``),
+``pipeline.maps.render.render_maps`` under the demo's novel lights and view (``pipeline.demo``),
 on the reconstruction's texels as the demo scores them, and shows PSNR and SSIM from
-``pipeline.metrics.compare_renders``.
+``pipeline.maps.metrics.compare_renders``.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def comparison_renders() -> list[tuple[str, object, tuple[float, float, float]]]
 
         if hasattr(demo, "NOVEL_RENDERS"):
             return [(r.name, r.light, tuple(r.view)) for r in demo.NOVEL_RENDERS]
-    from pipeline.render import DiskLight, PointLight
+    from pipeline.maps.render import DiskLight, PointLight
 
     view = (70.0, -150.0, 180.0)
     return [("point-front-right", PointLight((60.0, -50.0, 150.0)), view),
@@ -52,11 +52,11 @@ def comparison_renders() -> list[tuple[str, object, tuple[float, float, float]]]
 
 def compare_job(_token, maps, truth, light, view):
     """Renders of the ground truth and the reconstruction (on the reconstruction's texels, as the
-    demo scores them), their difference, and PSNR/SSIM from ``pipeline.metrics``."""
+    demo scores them), their difference, and PSNR/SSIM from ``pipeline.maps.metrics``."""
     import dataclasses
 
-    render = need_attr("pipeline.render", "render_maps", "Rendering")
-    compare = need_attr("pipeline.metrics", "compare_renders", "Comparing renders")
+    render = need_attr("pipeline.maps.render", "render_maps", "Rendering")
+    compare = need_attr("pipeline.maps.metrics", "compare_renders", "Comparing renders")
     test = render(maps, light, view)
     if truth.shape == maps.shape and np.allclose(truth.extent_mm, maps.extent_mm):
         ref = render(dataclasses.replace(truth, mask=maps.mask), light, view)
@@ -247,7 +247,7 @@ class PreviewPanel(Panel):
     def _maps_changed(self, folder) -> None:
         if folder is None:
             return
-        from pipeline.svbrdf import load_maps
+        from pipeline.maps.svbrdf import load_maps
 
         try:
             self.maps = load_maps(folder)
@@ -270,7 +270,7 @@ class PreviewPanel(Panel):
 
     def _find_truth(self, folder: Path):
         """The session's ground truth: the maps folder's session, or the one the studio has open."""
-        from pipeline.svbrdf import load_maps
+        from pipeline.maps.svbrdf import load_maps
 
         for candidate in (folder.parent / "ground_truth",
                           (self.state.session_folder or folder.parent) / "ground_truth"):

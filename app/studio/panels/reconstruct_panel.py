@@ -54,7 +54,7 @@ def reconstruct_job(token, session: Path, out: Path, device: str, refine: bool =
         folder = Path(rec.reconstruct_session(session, out, device=device, progress=token.progress,
                                               cancel=token.cancelled, resume=True, refine=refine,
                                               noise=noise))
-    from pipeline.svbrdf import load_maps
+    from pipeline.maps.svbrdf import load_maps
 
     return folder, load_maps(folder)
 
@@ -128,7 +128,7 @@ class ReconstructPanel(Panel):
                 self.mark(StepState.NOT_STARTED, "")
 
     def _load_existing(self, folder: Path) -> None:
-        from pipeline.svbrdf import load_maps
+        from pipeline.maps.svbrdf import load_maps
 
         try:
             maps = load_maps(folder)

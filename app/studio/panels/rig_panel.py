@@ -174,7 +174,7 @@ class RigPanel(Panel):
 
     # -- rig ---------------------------------------------------------------------------
     def load_rig(self, name_or_path: str) -> None:
-        from pipeline.rig import load_rig
+        from pipeline.physics.rig import load_rig
 
         if self.state.client is not None and self.state.rig is not None:
             self.disconnect_device()

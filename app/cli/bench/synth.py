@@ -15,36 +15,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def measure(rig_name: str, batch: int, seconds: float, device: str) -> dict[str, float | str]:
-    import time
-
-    import torch
-
-    from pipeline.rig import load_rig
-    from pipeline.synthesis import LumitexelStream
-
-    rig = load_rig(rig_name)
-    stream = LumitexelStream(rig, batch, seed=0, device=device)
-    stream.next_batch()  # warm up
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds or n == 0:
-        _, m = stream.next_batch()
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        n += m.shape[0]
-    dt = time.perf_counter() - t0
-    return {"rig": rig_name, "num_leds": rig.num_leds, "device": device,
-            "lumitexels_per_s": n / dt, "ns_per_led_evaluation": dt / (n * rig.num_leds) * 1e9}
-
-
 def run(args: argparse.Namespace) -> int:
     import torch
 
     from app.cli.common import print_json
+    from pipeline.bench.synth import measure_synthesis
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    rows = [measure(r, args.batch, args.seconds, device) for r in (args.rig or ["kang2018", "mini"])]
+    rigs = args.rig or ["kang2018", "mini"]
+    rows = [measure_synthesis(r, args.batch, args.seconds, device) for r in rigs]
     if args.json:
         print_json(rows)
     else:

@@ -71,7 +71,7 @@ def reference_exposure(reference: np.ndarray, percentile: float = REFERENCE_PERC
 
 def to_display(radiance: np.ndarray, scale: float) -> np.ndarray:
     """Linear radiance -> sRGB-encoded float in [0, 1] after multiplying by ``scale``."""
-    from pipeline.render import linear_to_srgb
+    from pipeline.maps.render import linear_to_srgb
 
     return linear_to_srgb(np.asarray(radiance, dtype=np.float64) * scale)
 

@@ -24,7 +24,7 @@ from pipeline.ldae.modelio import load_model
 from pipeline.ldae.pictures import grid, labelled, lumitexel_image, pattern_tile
 from pipeline.ldae.plots import line_plot, png_bytes
 from pipeline.ldae.train import train
-from pipeline.rig import Rig
+from pipeline.physics.rig import Rig
 
 Log = Callable[[str], None]
 
@@ -77,7 +77,7 @@ def _lumitexel_rows(rig: Rig, data: torch.Tensor, decoders: dict[str, Callable[[
 def figures(rig: Rig, out: str | Path, base: TrainConfig, counts: tuple[int, ...] = (4, 8, 16, 32),
             main: int = 16, kappa_in_loop: float = 0.01, samples: int = 10_000, seed: int = EVAL_SEED,
             log: Log = print) -> dict[str, Any]:
-    from pipeline.synthesis import fixed_set
+    from pipeline.physics.synthesis import fixed_set
 
     out = Path(out)
     specs = run_specs(base, counts, main, kappa_in_loop)

@@ -1,6 +1,6 @@
 """The built-in rigs, generated from a few numbers so their choices stay explicit.
 
-``python -m pipeline.rig_presets`` rewrites ``resources/rigs/*.json``; a test checks
+``python -m pipeline.physics.rig_presets`` rewrites ``resources/rigs/*.json``; a test checks
 the shipped files equal what this module generates. The choices are documented in
 docs/rigs.md.
 """
@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.physics.rig import RIG_FORMAT, RIG_VERSION, save_rig_dict
 from pipeline.resources import resource_path
-from pipeline.rig import RIG_FORMAT, RIG_VERSION, save_rig_dict
 
 BOX = (420.0, 360.0, 210.0)  # x (left-right), y (front-back), z (height), mm
 FULL_PITCH = 6.0  # mm, the full rig's LED spacing on every board
@@ -120,7 +120,7 @@ def _set_power(doc: dict[str, Any], power: float) -> None:
 
 
 def _normalising_power(doc: dict[str, Any]) -> float:
-    from pipeline.rig import rig_from_dict
+    from pipeline.physics.rig import rig_from_dict
 
     rig = rig_from_dict(doc)
     # m = E * (rho_d / pi) * cos_p * cos_l / r^2 with rho_d = 1 must peak at 1.

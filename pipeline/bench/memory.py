@@ -43,9 +43,9 @@ def make_session(folder: Path, rig_name: str, num_patterns: int, size: int, seed
     from pipeline.acquisition.session import Session
     from pipeline.ldae.model import LdaeArchitecture, LdaeNet
     from pipeline.ldae.modelio import load_model, save_model
-    from pipeline.lumitexel import RigTensors
-    from pipeline.rig import load_rig
-    from pipeline.synthesis import sample_parameters
+    from pipeline.physics.lumitexel import RigTensors
+    from pipeline.physics.rig import load_rig
+    from pipeline.physics.synthesis import sample_parameters
 
     rig = load_rig(rig_name)
     torch.manual_seed(seed)

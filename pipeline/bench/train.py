@@ -8,10 +8,11 @@ from typing import Any
 import torch
 
 from pipeline.ldae.loss import total_loss
-from pipeline.ldae.model import LdaeArchitecture, LdaeNet, parameter_count
+from pipeline.ldae.model import LdaeArchitecture, LdaeNet, parameter_count, parse_widths
 from pipeline.ldae.optim import RmsProp
-from pipeline.rig import load_rig
-from pipeline.synthesis import LumitexelStream
+from pipeline.ldae.train import training_autocast
+from pipeline.physics.rig import load_rig
+from pipeline.physics.synthesis import LumitexelStream
 
 
 def _sync(device: str) -> None:
@@ -20,10 +21,17 @@ def _sync(device: str) -> None:
 
 
 def measure_training(rig_name: str, device: str, num_patterns: int = 32, batch: int = 50,
-                     seconds: float = 10.0) -> dict[str, Any]:
-    """Time full training steps (synthesis + forward + backward + RMSProp) for ``seconds``."""
+                     seconds: float = 10.0, widths: str | None = None,
+                     mixed_precision: bool = True) -> dict[str, Any]:
+    """Time full training steps (synthesis + forward + backward + RMSProp) for ``seconds``.
+
+    ``widths``: a preset name or 10 widths (pipeline.ldae.model.parse_widths); None, the
+    rig's default. The forward pass runs under the trainer's autocast (bfloat16 on CUDA).
+    """
     rig = load_rig(rig_name)
-    net = LdaeNet(LdaeArchitecture(rig.num_leds, num_patterns)).to(device)
+    hidden = parse_widths(widths) if widths else ()
+    net = LdaeNet(LdaeArchitecture(rig.num_leds, num_patterns, hidden)).to(device)
+    autocast = training_autocast(torch.device(device), mixed_precision)
     opt = RmsProp(list(net.parameters()), lr=1e-4, alpha=0.9, momentum=0.9)
     stream = LumitexelStream(rig, batch, seed=0, device=device)
     synth_t = total_t = 0.0
@@ -35,7 +43,9 @@ def measure_training(rig_name: str, device: str, num_patterns: int = 32, batch: 
         _, x = stream.next_batch()
         _sync(device)
         t1 = time.perf_counter()
-        loss, _ = total_loss(net(x), x, net.patterns)
+        with autocast:
+            decoded = net(x)
+        loss, _ = total_loss(decoded.float(), x, net.patterns)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -52,6 +62,8 @@ def measure_training(rig_name: str, device: str, num_patterns: int = 32, batch: 
         if t2 >= t_end:
             break
     return {"rig": rig_name, "num_leds": rig.num_leds, "device": device, "num_patterns": num_patterns,
+            "widths": widths or "default", "hidden_widths": list(net.arch.hidden_widths),
+            "mixed_precision": mixed_precision and device.startswith("cuda"),
             "batch": batch, "steps": steps, "steps_per_s": steps / total_t,
             "samples_per_s": steps * batch / total_t, "synthesis_share": synth_t / total_t,
             "parameters": parameter_count(net), "threads": torch.get_num_threads()}

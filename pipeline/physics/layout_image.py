@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.rig import Rig
+from pipeline.physics.rig import Rig
 
 BOARD_COLOURS = np.array(
     [[230, 97, 1], [253, 184, 99], [94, 60, 153], [178, 171, 210], [27, 158, 119],

@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from app.cli.common import print_json, torch_device
-    from pipeline.memory_bench import measure
+    from pipeline.bench.memory import measure
 
     if args.threads:
         torch.set_num_threads(args.threads)

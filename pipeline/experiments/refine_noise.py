@@ -23,9 +23,9 @@ Log = Callable[[str], None]
 def score_maps(demo_dir: Path, maps: Any, device: str = "cpu") -> tuple[float, float]:
     """Mean PSNR (dB) and SSIM of ``maps`` over the demo's novel renders, on the demo's mask."""
     from pipeline.demo import NOVEL_RENDERS, _common_mask
-    from pipeline.metrics import compare_renders
-    from pipeline.render import render_maps
-    from pipeline.svbrdf import load_maps
+    from pipeline.maps.metrics import compare_renders
+    from pipeline.maps.render import render_maps
+    from pipeline.maps.svbrdf import load_maps
 
     gt = load_maps(demo_dir / "session" / "ground_truth")
     mask = _common_mask(maps, load_maps(demo_dir / "olat-maps"))
@@ -38,8 +38,8 @@ def score_maps(demo_dir: Path, maps: Any, device: str = "cpu") -> tuple[float, f
 def sweep(demo_dirs: Sequence[str | Path], noises: Sequence[float], out: str | Path, device: str = "cpu",
           log: Log = print) -> dict[str, dict[str, dict[str, float]]]:
     """{sample: {setting: {psnr_db, ssim}}}; setting is "no-refine" or the noise level."""
+    from pipeline.maps.svbrdf import load_maps
     from pipeline.reconstruct import reconstruct_session
-    from pipeline.svbrdf import load_maps
 
     settings: list[float | None] = [None, *noises]
     table: dict[str, dict[str, dict[str, float]]] = {}

@@ -115,7 +115,7 @@ def preview_images(maps: SvbrdfMaps) -> dict[str, np.ndarray]:
 
 def save_maps(maps: SvbrdfMaps, folder: str | Path, previews: bool = True) -> Path:
     """Write the maps folder (EXR, then PNG previews, then maps.json last)."""
-    from pipeline.layout_image import write_png
+    from pipeline.physics.layout_image import write_png
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)

@@ -1,4 +1,4 @@
-"""Round-trip timings of the client against the virtual controller: ``python -m pipeline.device.bench``.
+"""Round-trip timings of the client against the virtual controller: ``python -m pipeline.bench.protocol``.
 
 Measures what the protocol and the host cost on this machine, with no line speed limit
 (pty and loopback TCP); docs/protocol.md quotes its output.
@@ -12,7 +12,7 @@ import numpy as np
 
 from pipeline.device.client import LedControllerClient
 from pipeline.device.server import start_virtual_controller
-from pipeline.rig import load_rig
+from pipeline.physics.rig import load_rig
 
 CASES = (("mini", 16), ("kang2018", 32))
 REPEATS = 200

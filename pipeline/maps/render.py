@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from pipeline.brdf import diffuse_lobe, local_frame, specular_lobe, to_local
 from pipeline.errors import LumistageError
-from pipeline.svbrdf import SvbrdfMaps
+from pipeline.maps.svbrdf import SvbrdfMaps
+from pipeline.physics.brdf import diffuse_lobe, local_frame, specular_lobe, to_local
 
 DISK_RINGS = 4  # rings of the stratified disk pattern
 DISK_BASE = 4  # ring k holds DISK_BASE * (2k + 1) points: equal area per point

@@ -18,9 +18,9 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from pipeline.brdf import ALPHA_MAX, ALPHA_MIN
-from pipeline.lumitexel import RigTensors, render_lumitexels
-from pipeline.rig import Rig, SampleRegion
+from pipeline.physics.brdf import ALPHA_MAX, ALPHA_MIN
+from pipeline.physics.lumitexel import RigTensors, render_lumitexels
+from pipeline.physics.rig import Rig, SampleRegion
 
 DISTRIBUTIONS = ("anisotropic", "isotropic", "maps")
 

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from pipeline.brdf import F0, local_frame, to_local
-from pipeline.rig import Rig
+from pipeline.physics.brdf import F0, local_frame, to_local
+from pipeline.physics.rig import Rig
 
 # Upper bound on points x LEDs evaluated at once (each costs ~100 bytes of temporaries).
 DEFAULT_CHUNK_ELEMENTS = 1 << 22
@@ -142,7 +142,7 @@ def lumitexel_terms(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(diffuse, specular) lumitexels per unit ρd and ρs, each (N, c): m = ρd·Md + ρs·Ms.
 
-    Eq. 1 with ``pipeline.brdf``'s lobes (the tests check it against a per-LED float64
+    Eq. 1 with ``pipeline.physics.brdf``'s lobes (the tests check it against a per-LED float64
     reference built from them), arranged for speed, since this is the training stream's
     inner loop: components are contiguous (N, c) blocks, the cos θi of Eq. 1 cancels the
     BRDF's 1 / cos θi, the half vector is never normalised (with unit ωi, ωo:

@@ -1,0 +1,32 @@
+"""What a fitting engine does: the two operations the fitter's LM needs, done its own way."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol
+
+import torch
+
+from pipeline.fit.model import PointGeometry
+from pipeline.fit.state import LmSettings, LmState
+
+
+class FitEngine(Protocol):
+    """Trial costs and LM for points ``geo`` with targets ``y`` (N, c), or with
+    ``projection`` (k, c) measurements ``y`` (N, k) = projection @ lumitexel."""
+
+    name: str
+    chunk_elements: int  # points x LEDs the fitter hands over at once
+
+    def trial_costs(self, geo: PointGeometry, y: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
+                    alpha_y: torch.Tensor, projection: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """ρd, ρs (exact NNLS) and the squared residual of every point at these parameters."""
+        ...
+
+    def levenberg_marquardt(self, geo: PointGeometry, y: torch.Tensor, state: LmState,
+                            settings: LmSettings, cancel: Callable[[], bool] | None,
+                            projection: torch.Tensor | None, exact: float) -> LmState:
+        """Refine ``state`` (same order); a point whose cost is <= exact ||y||² is done.
+        Raises CancelledError when ``cancel()`` turns true."""
+        ...

@@ -1,0 +1,107 @@
+"""The compiled CPU engine: numba kernels, each point its own compiled LM loop.
+
+:mod:`pipeline.fit.kernels` evaluates the model, its Gram entries and normal equations
+fused (no (N, 7, c) Jacobian in memory); :mod:`pipeline.fit.lm_kernel` runs the same step
+rules as the batched torch engine per point, so converged points cost nothing. Threads
+take blocks of points.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from pipeline.errors import CancelledError
+from pipeline.fit import kernels, lm_kernel
+from pipeline.fit.kernels import parallel_points
+from pipeline.fit.model import PointGeometry
+from pipeline.fit.nnls import nnls2
+from pipeline.fit.state import LmSettings, LmState
+
+# points x LEDs per block of the compiled loop; cancel() is polled between blocks, which
+# take at most ~0.3 s (40 iterations at ~15 ns per LED and iteration)
+COMPILED_BLOCK_ELEMENTS = 1 << 19
+
+
+def projection_for_kernels(projection: torch.Tensor | None) -> np.ndarray:
+    """Wᵀ (c, k) as the kernels take it, float64; shape (0, 0) for no projection."""
+    if projection is None:
+        return np.zeros((0, 0))
+    return projection.t().to(torch.float64).contiguous().numpy()
+
+
+class CompiledCpuEngine:
+    """LM and trial costs through the fused numba kernels, on the CPU."""
+
+    name = "compiled-cpu"
+    # points x LEDs fitted together (the kernels keep only the ~36 bytes of geometry per
+    # entry, ~150 MB): bigger batches than the torch model's, fewer LM iterations in all
+    chunk_elements = 1 << 22
+
+    def trial_costs(self, geo: PointGeometry, y: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
+                    alpha_y: torch.Tensor, projection: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        n, dt = len(geo), frame.dtype
+        arrays = geo.kernel_arrays()
+        yn = y.contiguous().numpy()
+        rows = np.arange(n, dtype=np.int64)
+        out = np.empty((n, 6))
+        pt = projection_for_kernels(projection)
+        # parameters in float64 (as in the compiled LM): one compiled variant per geometry dtype
+        f, ax, ay = (t.to(torch.float64).contiguous().numpy() for t in (frame, alpha_x, alpha_y))
+
+        def run(sl: slice) -> None:
+            kernels.trial_gram_kernel(rows[sl], *arrays, f[sl], ax[sl], ay[sl], yn, pt, out[sl])
+
+        kernels.parallel_points(run, n, torch.get_num_threads())
+        a, b, c, p, q, yy = torch.from_numpy(out).unbind(1)
+        rd, rs = nnls2(a, b, c, p, q)
+        # from the float64 Gram entries: exact enough to rank trials at the noise-free optimum
+        cost = yy - 2.0 * (rd * p + rs * q) + rd * rd * a + 2.0 * rd * rs * b + rs * rs * c
+        return rd.to(dt), rs.to(dt), torch.clamp(cost, min=0).to(dt)
+
+    def levenberg_marquardt(self, geo: PointGeometry, y: torch.Tensor, state: LmState,
+                            settings: LmSettings, cancel: Callable[[], bool] | None,
+                            projection: torch.Tensor | None, exact: float) -> LmState:
+        """lm_kernel.lm_points over blocks of points, the blocks split over threads."""
+        n = len(geo)
+        arrays = geo.kernel_arrays()
+        yn = y.contiguous().numpy()
+        pt = projection_for_kernels(projection)
+        s = np.zeros(12)
+        s[[lm_kernel.LO, lm_kernel.HI]] = math.log(settings.alpha_min), math.log(settings.alpha_max)
+        s[lm_kernel.NZ_MIN], s[lm_kernel.MAX_IT] = settings.normal_z_min, settings.max_iterations
+        s[lm_kernel.FTOL], s[lm_kernel.XTOL] = settings.ftol, settings.xtol
+        s[lm_kernel.LAM0], s[lm_kernel.LAM_MAX] = settings.lambda_init, settings.lambda_max
+        s[lm_kernel.MAX_ROT], s[lm_kernel.MAX_LA] = settings.max_rotation, settings.max_log_alpha_step
+        s[lm_kernel.EXACT] = exact
+        frames = state.frame.to(torch.float64).contiguous().numpy().copy()
+        values = torch.stack([state.log_ax, state.log_ay, state.rho_d, state.rho_s, state.cost],
+                             dim=1).to(torch.float64)
+        counters = [state.iterations.unsqueeze(1).to(torch.float64),
+                    state.converged.unsqueeze(1).to(torch.float64)]
+        states = torch.cat([values, *counters], dim=1).contiguous().numpy().copy()
+        idx = np.arange(n, dtype=np.int64)
+        threads = torch.get_num_threads()
+        step = max(16, COMPILED_BLOCK_ELEMENTS // max(1, arrays[3].shape[1]))
+        for start in range(0, n, step):
+            if cancel is not None and cancel():
+                raise CancelledError("fitting cancelled")
+            block = slice(start, min(n, start + step))
+
+            def run(part: slice, block: slice = block) -> None:
+                rows = idx[block][part]
+                lm_kernel.lm_points(rows, *arrays, yn, pt, s, frames[block][part], states[block][part])
+
+            parallel_points(run, block.stop - block.start, threads, balance=True)
+        dt = y.dtype
+        out = torch.from_numpy(states)
+        state.frame = torch.from_numpy(frames).to(dt)
+        state.log_ax, state.log_ay = out[:, 0].to(dt), out[:, 1].to(dt)
+        state.rho_d, state.rho_s, state.cost = out[:, 2].to(dt), out[:, 3].to(dt), out[:, 4].to(dt)
+        state.iterations = out[:, 5].to(torch.long)
+        state.converged = out[:, 6] > 0
+        return state
