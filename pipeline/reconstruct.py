@@ -16,11 +16,16 @@ Memory is bounded: the measurements of the needed pixels are gathered image by i
 into an array (in RAM when small, else a memory-mapped file in the output folder), then
 decoded and fitted chunk by chunk. Every finished chunk is saved atomically under
 ``OUT/.partial/``, so a cancelled or crashed run resumes where it stopped (docs/reconstruction.md).
+Before anything large is allocated the peak is estimated and a job beyond the memory budget
+refused (pipeline.memory_budget). One process writes an output folder at a time (a lock
+beside it), and the maps are written into a new folder swapped in whole at the end, so the
+folder holds the old maps or the new ones, never a mixture (docs/reliability.md).
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -35,9 +40,21 @@ import numpy as np
 import torch
 
 from pipeline.errors import CancelledError, FileFormatError, LumistageError
-from pipeline.fileio import atomic_write_json, load_json_object
+from pipeline.fileio import (
+    atomic_write_json,
+    clean_stale_temps,
+    fresh_staging,
+    load_json_object,
+    output_lock,
+    recover_folder,
+    replace_folder,
+    staging_path,
+    temp_suffix,
+    write_errors_named,
+)
 from pipeline.fit.refine import DEFAULT_NOISE
 from pipeline.maps.svbrdf import SvbrdfMaps, save_maps, texel_centres
+from pipeline.memory_budget import check_memory, reconstruct_estimate
 
 STATE_FORMAT = "lumistage-reconstruct-state"
 STATE_VERSION = 1
@@ -50,6 +67,10 @@ DECODE_MODES = ("luminance", "rgb")
 DEFAULT_DECODE = "rgb"
 RAM_BUDGET_BYTES = 512 << 20  # measurements larger than this go to a memory-mapped file
 _FIT_FIELDS = ("normal", "tangent", "alpha_x", "alpha_y", "rho_d", "rho_s", "residual", "flags")
+# what save_maps writes (NAME.exr, NAME.png previews, maps.json): replaced by a new run; any
+# other entry of the folder (a user's notes) is carried over into the new one
+MAP_STEMS = ("normal", "tangent", "alpha", "rho_d", "rho_s", "residual", "flags", "mask")
+_RESUME_HINT = "then run the same command again: it resumes from the chunks already fitted"
 
 
 @dataclass(frozen=True)
@@ -147,11 +168,15 @@ def texel_pixels(camera_model: Any, grid: TexelGrid, valid: np.ndarray,
 
 
 def _atomic_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-    np.savez(tmp, **arrays)
-    with open(tmp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    tmp = path.with_name(f".{path.stem}{temp_suffix()}.npz")
+    try:
+        with write_errors_named(path, then=_RESUME_HINT):
+            np.savez(tmp, **arrays)
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)  # a failed write frees its space at once
 
 
 def _load_chunk(path: Path, n: int) -> dict[str, np.ndarray] | None:
@@ -215,7 +240,8 @@ class _Plan:
     """What a session's reconstruction computes: grid, pixels, rigs, decoder, measurement scale."""
 
     def __init__(self, session: Any, resolution: int | None, device: str, refine: bool = True,
-                 noise: float = DEFAULT_NOISE, decode: str = DEFAULT_DECODE) -> None:
+                 noise: float = DEFAULT_NOISE, decode: str = DEFAULT_DECODE,
+                 chunk_pixels: int = DEFAULT_CHUNK_PIXELS) -> None:
         if decode not in DECODE_MODES:
             raise LumistageError(f"decode mode must be one of {', '.join(DECODE_MODES)}, got {decode!r}")
         self.session = session
@@ -224,6 +250,10 @@ class _Plan:
         self.noise = noise
         self.kind = session.kind
         self.grid = texel_grid(session, resolution)
+        self.calibration = _Calibration.of(session)
+        self._load_decoder(session, device)
+        # with the model loaded (the available memory then counts it), before the grid's arrays
+        check_reconstruct_memory(session, self.grid, resolution, chunk_pixels, self.fit_rig.num_leds)
         positions, valid = session.pixel_positions()
         self.texel_pixel, self.texel_measured = texel_pixels(session.camera_model(), self.grid, valid,
                                                              positions)
@@ -231,7 +261,10 @@ class _Plan:
         if self.pixels.size == 0:
             raise LumistageError(f"{session.folder}: no camera pixel sees the sample region")
         self.positions = positions.reshape(-1, 3)[self.pixels]
-        self.calibration = _Calibration.of(session)
+        self.num_images = session.num_images
+
+    def _load_decoder(self, session: Any, device: str) -> None:
+        """The model (patterns sessions), the rig to fit with and the measurement scale."""
         capture_rig = session.rig()
         self.model = None
         if self.kind == "patterns":
@@ -256,7 +289,6 @@ class _Plan:
             leds = np.asarray(session.manifest["olat"]["device_leds"], dtype=np.int64)
             self.fit_rig = self.calibration.olat_rig(capture_rig, session.olat_rig(), leds)
             self.scale = 255.0 / float(session.manifest["olat"]["value"])
-        self.num_images = session.num_images
 
     def fingerprint(self) -> str:
         """Identifies the inputs; partial results of another fingerprint are discarded."""
@@ -273,6 +305,39 @@ class _Plan:
         return h.hexdigest()
 
 
+def check_reconstruct_memory(session: Any, grid: TexelGrid, resolution: int | None, chunk_pixels: int,
+                             leds: int) -> None:
+    """Refuse a reconstruction whose estimated peak exceeds the memory budget, naming the
+    option that makes it large (--resolution or --chunk); ``leds``: of the rig fitted with."""
+    h, w = grid.shape
+    cw, ch = session.image_size()
+    est = reconstruct_estimate(h * w, cw * ch, session.num_images, leds, chunk_pixels, RAM_BUDGET_BYTES)
+    if est.chunk > est.texels:
+        what = (f"reconstruction with --chunk {chunk_pixels} (up to {min(chunk_pixels, h * w, cw * ch):,} "
+                f"pixels x {leds:,} LEDs at a time)")
+        advice = "use a smaller --chunk"
+    else:
+        source = f"--resolution {resolution}" if resolution is not None else "the session's grid"
+        what = f"reconstruction of {w:,} x {h:,} texels ({source})"
+        advice = "use a lower --resolution"
+    check_memory(est.total, what, advice)
+
+
+def _memory_mapped(path: Path, shape: tuple[int, ...]) -> np.ndarray:
+    """A float32 .npy memory map whose blocks are allocated now: a full disk fails here, naming
+    the file, and not as a bus error when a page is first written."""
+    with write_errors_named(path, then=_RESUME_HINT):
+        meas = np.lib.format.open_memmap(path, mode="w+", dtype=np.float32, shape=shape)
+        if hasattr(os, "posix_fallocate"):
+            with open(path, "rb+") as fh:
+                try:
+                    os.posix_fallocate(fh.fileno(), 0, os.fstat(fh.fileno()).st_size)
+                except OSError as exc:
+                    if exc.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+                        raise
+    return meas
+
+
 def _gather_measurements(plan: _Plan, partial: Path, cancel: Callable[[], bool] | None
                          ) -> Iterator[tuple[int, np.ndarray | None]]:
     """Yield (images read, None) while reading, then (total, array (P, #, 3) float32)."""
@@ -281,8 +346,7 @@ def _gather_measurements(plan: _Plan, partial: Path, cancel: Callable[[], bool] 
     if nbytes <= RAM_BUDGET_BYTES:
         meas = np.empty((p, k, 3), np.float32)
     else:
-        meas = np.lib.format.open_memmap(partial / "measurements.npy", mode="w+", dtype=np.float32,
-                                         shape=(p, k, 3))
+        meas = _memory_mapped(partial / "measurements.npy", (p, k, 3))
     for i in range(k):
         if cancel is not None and cancel():
             raise CancelledError("reconstruction cancelled")
@@ -365,19 +429,57 @@ def reconstruct_steps(
         raise LumistageError(f"{out}: the maps folder must not be the session folder")
     if not 0.0 <= noise < 1.0:
         raise LumistageError(f"measurement noise must be in [0, 1), got {noise}")
-    plan = _Plan(session, resolution, device, refine, noise, decode)
+    plan = _Plan(session, resolution, device, refine, noise, decode, chunk_pixels)
+    out = out.resolve()  # the real folder is swapped, not a symbolic link to it
+    with output_lock(out, "reconstruction"):
+        _prepare_out(out)
+        yield from _reconstruct_locked(plan, out, device, chunk_pixels, cancel, resume, t0)
+
+
+def _is_carried_over(name: str) -> bool:
+    """Whether an entry of a maps folder is not part of the maps (so a new run keeps it)."""
+    p = Path(name)
+    return not (name.startswith(".") or name == "maps.json"
+                or (p.suffix in (".exr", ".png") and p.stem in MAP_STEMS))
+
+
+def _prepare_out(out: Path) -> None:
+    """Check and tidy the output folder (holding its lock): it must be a maps folder, an
+    interrupted one or a new one; what killed runs left is put back or removed."""
+    if out.exists() and not out.is_dir():
+        raise LumistageError(f"{out}: exists and is not a folder; give --out a folder for the maps")
+    with write_errors_named(out, then=_RESUME_HINT):
+        recover_folder(out, _is_carried_over)
+        if out.is_dir() and not ((out / "maps.json").exists() or (out / PARTIAL).exists()):
+            foreign = sorted(n for n in os.listdir(out) if _is_carried_over(n))
+            if foreign:
+                raise LumistageError(f"{out}: is not a maps folder (it holds {foreign[0]!r} and no "
+                                     "maps.json); give --out a new or empty folder")
+        clean_stale_temps(out)
+        clean_stale_temps(out / PARTIAL)
+
+
+def _open_partial(out: Path, state: dict[str, Any], resume: bool) -> Path:
+    """``OUT/.partial`` with ``state``: kept when it holds the same inputs (resume), else new."""
     partial = out / PARTIAL
+    with write_errors_named(partial / "state.json", then=_RESUME_HINT):
+        if partial.exists():
+            old = None
+            with contextlib.suppress(LumistageError):
+                old = load_json_object(partial / "state.json")
+            if not resume or old != state:
+                shutil.rmtree(partial)
+        partial.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(partial / "state.json", state)
+    return partial
+
+
+def _reconstruct_locked(plan: _Plan, out: Path, device: str, chunk_pixels: int,
+                        cancel: Callable[[], bool] | None, resume: bool, t0: float
+                        ) -> Iterator[ReconstructEvent]:
     state = {"format": STATE_FORMAT, "version": STATE_VERSION, "fingerprint": plan.fingerprint(),
              "chunk_pixels": int(chunk_pixels), "pixels": int(plan.pixels.size)}
-    if partial.exists():
-        old = None
-        with contextlib.suppress(LumistageError):
-            old = load_json_object(partial / "state.json")
-        if not resume or old != state:
-            shutil.rmtree(partial)
-    partial.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(partial / "state.json", state)
-
+    partial = _open_partial(out, state, resume)
     total = int(plan.pixels.size)
     starts = list(range(0, total, chunk_pixels))
     chunk_files = [partial / f"chunk_{i:05d}.npz" for i in range(len(starts))]
@@ -413,10 +515,22 @@ def reconstruct_steps(
     del meas
     yield ReconstructEvent(total, total, "writing maps", "write")
     fits = {k: np.concatenate([r[k] for r in results if r is not None]) for k in _FIT_FIELDS}
-    maps = _assemble(plan, fits, time.perf_counter() - t0, device)
-    save_maps(maps, out)
-    shutil.rmtree(partial, ignore_errors=True)
+    _write_maps(_assemble(plan, fits, time.perf_counter() - t0, device), out)
     yield ReconstructEvent(total, total, f"wrote {out}", "done")
+
+
+def _write_maps(maps: SvbrdfMaps, out: Path) -> None:
+    """Write the maps into a new folder beside ``out`` and swap it in whole: until the swap
+    ``out`` keeps the old maps (and ``.partial``, for a resume), after it the new ones."""
+    staged = staging_path(out)
+    try:
+        with write_errors_named(out, {staged: out}, then=_RESUME_HINT):
+            fresh_staging(out)
+            save_maps(maps, staged)
+            replace_folder(staged, out, _is_carried_over)  # the old folder and its .partial go
+    except BaseException:
+        shutil.rmtree(staged, ignore_errors=True)  # frees the space a full disk needs
+        raise
 
 
 def _assemble(plan: _Plan, fits: dict[str, np.ndarray], seconds: float, device: str) -> SvbrdfMaps:

@@ -252,3 +252,28 @@ def test_bad_manifests_name_the_field(tmp_path, mini_rig, rigged):
     path.write_text("{ not json")
     with pytest.raises(FileFormatError, match=r"manifest\.json: line 1"):
         Session.open(tmp_path / "s")
+
+
+def test_manifest_rewrites_encode_each_image_record_once(monkeypatch) -> None:
+    """A capture rewrites its manifest after every image; encoding all records each time
+    made long (OLAT) captures quadratic. The text is the same JSON document either way."""
+    import json
+
+    from pipeline.acquisition import session as session_module
+
+    rec = {"index": 0, "file": "images/0000.exr", "sha256": "ab" * 32, "exposures_s": [0.5, 0.0625]}
+    doc = {"format": "lumistage-session", "olat": {"device_leds": [1, 2]},
+           "images": [dict(rec, index=i) for i in range(50)]}
+    cache: dict = {}
+    assert json.loads(session_module.manifest_text(doc, cache)) == doc
+    calls = []
+    real_dumps = json.dumps
+    monkeypatch.setattr(session_module.json, "dumps",
+                        lambda obj, **kw: calls.append(obj) or real_dumps(obj, **kw))
+    doc["images"].append(dict(rec, index=50))
+    doc["images"][3] = dict(rec, index=3, sha256="cd" * 32)
+    text = session_module.manifest_text(doc, cache)
+    monkeypatch.undo()
+    assert json.loads(text) == doc
+    encoded_records = [c for c in calls if isinstance(c, dict) and "sha256" in c]
+    assert [r["index"] for r in encoded_records] == [3, 50]  # only the new and the changed record

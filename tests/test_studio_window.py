@@ -202,7 +202,8 @@ def test_calibrate_panel_shows_a_calibration_and_refuses_another_rigs(window, qt
     panel = window.panels[Step.CALIBRATE]
     panel.load(path)
     assert window.state.calibration_path == path
-    assert window.state.steps[Step.CALIBRATE] == (StepState.ATTENTION, "colour, albedo calibrated")
+    # partial, yet done: calibration is optional on the virtual rig (nominal values otherwise)
+    assert window.state.steps[Step.CALIBRATE] == (StepState.DONE, "colour, albedo calibrated")
     assert "albedo scale 1.2500" in panel.rows["albedo"][1].text()
     assert "1.100 0.000 0.000" in panel.rows["color"][1].text()
     assert panel.rows["albedo"][2].text() == "just now"

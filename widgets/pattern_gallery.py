@@ -124,7 +124,8 @@ class PatternGallery(QWidget):
                 self.grid.addWidget(view, k + 1, col + 1)
                 self._show(name, k)
         if stop < self._rows:
-            QTimer.singleShot(0, lambda: self._add_rows(stop, generation))
+            # with the gallery as context: the call is dropped if the gallery is deleted meanwhile
+            QTimer.singleShot(0, self, lambda: self._add_rows(stop, generation))
         else:
             self._update_status()
 

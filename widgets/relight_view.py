@@ -60,6 +60,11 @@ class RelightView(QOpenGLWidget):
     def maps(self) -> SvbrdfMaps | None:
         return self._maps
 
+    def clear_maps(self) -> None:
+        """Show nothing (the maps were closed); the light and view stay."""
+        self._maps, self._maps_dirty = None, False
+        self.update()
+
     def set_point_light(self, position: tuple[float, float, float], power: float | None = None) -> None:
         self._set_light(PointLight(tuple(float(v) for v in position), power))  # type: ignore[arg-type]
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+RATIO_ALONE = "--ratio: only applies together with --exposure (a metered bracket uses ratio 8)"
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -27,7 +29,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--sample-resolution", type=int, default=256, help="texels per side of a built-in sample")
     p.add_argument("--gain", type=float, default=1.0, help="sensor gain")
     p.add_argument("--exposure", type=float, default=None, help="longest exposure, s (default: metered)")
-    p.add_argument("--ratio", type=float, default=8.0, help="exposure ratio between bracket frames")
+    p.add_argument("--ratio", type=float, default=None,
+                   help="exposure ratio between bracket frames, with --exposure (default 8)")
     p.add_argument("--calibration", default=None, help="calibration.json whose camera model the session uses")
     p.add_argument("--virtual-crosstalk", default=None, metavar="9 NUMBERS",
                    help="virtual camera: true 3x3 colour mixing, row-major, comma separated (for "
@@ -44,15 +47,18 @@ def run(args: argparse.Namespace) -> int:
 
     from pipeline.acquisition.capture import run_capture
     from pipeline.acquisition.hdr import BracketSettings
-    from pipeline.acquisition.session import Session
+    from pipeline.acquisition.session import Session, check_new_session_folder
     from pipeline.acquisition.setup import CameraSpec, model_patterns, open_capture_rig
     from pipeline.errors import LumistageError
     from pipeline.physics.rig import load_rig
 
+    _check_options(args)  # every value, before anything is opened or written
+    crosstalk = _crosstalk(args.virtual_crosstalk)
     out = Path(args.out)
     sample_maps = None
     if args.resume:
         session = Session.open(out)
+        _check_resume_options(args, session)
         rig = session.rig()
         if args.rig and load_rig(args.rig).hash != rig.hash:
             raise LumistageError(f"--rig {args.rig} differs from the rig of session {out}")
@@ -64,15 +70,15 @@ def run(args: argparse.Namespace) -> int:
         binning = int(cam_info.get("binning", args.binning))
         seed = args.seed + 7919 * len(session.completed())  # fresh noise for the retaken images
     else:
+        if not args.olat and not args.model:
+            raise LumistageError("capture needs --model (or --olat)")
+        check_new_session_folder(out)
         rig = load_rig(args.rig or "mini")
         spec = CameraSpec.parse(args.camera or "virtual")
         binning, seed = args.binning, args.seed
-        if not args.olat and not args.model:
-            raise LumistageError("capture needs --model (or --olat)")
     options = {}
     if spec.kind == "virtual":
-        options = {"true_response": args.virtual_response,
-                   "true_color_matrix": _crosstalk(args.virtual_crosstalk)}
+        options = {"true_response": args.virtual_response, "true_color_matrix": crosstalk}
         if args.resume:  # the virtual camera keeps the response it was created with
             recorded = session.manifest["camera"]
             options = {"true_response": recorded.get("true_response", 1.0),
@@ -93,7 +99,9 @@ def run(args: argparse.Namespace) -> int:
             else:
                 patterns, model_info = model_patterns(args.model, rig)
                 session = Session.create(out, kind="patterns", patterns=patterns, model=model_info, **common)
-        bracket = BracketSettings(base_exposure_s=args.exposure, ratio=args.ratio) if args.exposure else None
+        bracket = None
+        if args.exposure is not None:
+            bracket = BracketSettings(base_exposure_s=args.exposure, ratio=args.ratio or 8.0)
         for event in run_capture(session, cam, crig.controller, bracket=bracket):
             if event.stage != "image" or event.done == event.total or event.done % 10 == 0:
                 print(f"[{event.done}/{event.total}] {event.message}", flush=True)
@@ -102,6 +110,50 @@ def run(args: argparse.Namespace) -> int:
     finally:
         crig.close()
     return 0
+
+
+def _positive(name: str, value: float | None) -> None:
+    import math
+
+    from pipeline.errors import LumistageError
+
+    if value is not None and not 0 < value < math.inf:
+        raise LumistageError(f"{name}: {value} is not a positive number")
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    """One-line errors naming the option, raised before any device, camera or folder is touched."""
+    from pipeline.errors import LumistageError
+
+    _positive("--gain", args.gain)
+    _positive("--exposure", args.exposure)
+    _positive("--virtual-response", args.virtual_response)
+    if args.ratio is not None and not 1 < args.ratio < float("inf"):
+        raise LumistageError(f"--ratio: {args.ratio} must be a number above 1 (each bracket frame is "
+                             "that many times shorter)")
+    if args.ratio is not None and args.exposure is None and not args.resume:
+        raise LumistageError(RATIO_ALONE)
+    if args.seed < 0:
+        raise LumistageError(f"--seed: {args.seed} must be >= 0")
+    if args.binning < 1:
+        raise LumistageError(f"--binning: {args.binning} must be >= 1")
+    if not 8 <= args.sample_resolution <= 4096:
+        raise LumistageError(f"--sample-resolution: {args.sample_resolution} is not in 8..4096")
+
+
+def _check_resume_options(args: argparse.Namespace, session) -> None:  # type: ignore[no-untyped-def]
+    """--resume keeps the bracket the session recorded: refuse options that would be ignored."""
+    from pipeline.errors import LumistageError
+
+    recorded = session.manifest.get("exposure")
+    given = [name for name, value in (("--exposure", args.exposure), ("--ratio", args.ratio))
+             if value is not None]
+    if recorded and given:
+        raise LumistageError(f"{given[0]}: session {session.folder} records its bracket (base "
+                             f"{recorded.get('base_exposure_s')} s, ratio {recorded.get('ratio')}); --resume "
+                             "keeps it, so leave out --exposure and --ratio")
+    if args.ratio is not None and args.exposure is None:
+        raise LumistageError(RATIO_ALONE)
 
 
 def _crosstalk(text: str | None):  # type: ignore[no-untyped-def]
@@ -115,6 +167,8 @@ def _crosstalk(text: str | None):  # type: ignore[no-untyped-def]
         m = np.array([float(v) for v in text.split(",")]).reshape(3, 3)
     except ValueError:
         raise LumistageError(f"--virtual-crosstalk {text!r}: expected 9 comma-separated numbers") from None
+    if not np.all(np.isfinite(m)):
+        raise LumistageError(f"--virtual-crosstalk {text!r}: every number must be finite")
     return m
 
 

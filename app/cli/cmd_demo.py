@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 # pipeline.demo's defaults, repeated so that `lumistage --help` does not import torch
 DEFAULT_SAMPLE, DEFAULT_RESOLUTION, DEFAULT_BINNING = "brushed-metal", 48, 2
@@ -36,10 +37,36 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def check_memory(args: argparse.Namespace) -> None:
+    """Refuse, before anything is captured, a demo whose peak would exceed the memory budget."""
+    from pipeline.acquisition.virtual_camera import BASIS_BUDGET_BYTES
+    from pipeline.demo import DEMO_RIGS
+    from pipeline.memory_budget import check_memory, demo_estimate, sample_texels
+    from pipeline.physics.rig import load_rig
+    from pipeline.reconstruct import DEFAULT_CHUNK_PIXELS, RAM_BUDGET_BYTES
+
+    setup = DEMO_RIGS.get(args.rig)
+    size = sample_texels(args.sample, args.resolution)
+    if setup is None or size is None:  # the demo itself says what is wrong
+        return
+    rig = load_rig(setup.rig)
+    binning = max(1, setup.binning if args.binning is None else args.binning)
+    cam = rig.camera.intrinsics
+    pixels = max(1, cam.width // binning) * max(1, cam.height // binning)
+    olat_leds = load_rig(setup.olat_rig).num_leds if setup.olat_rig else rig.num_leds
+    w, h = size
+    estimate = demo_estimate(w * h, pixels, max(olat_leds, 32), rig.num_leds, DEFAULT_CHUNK_PIXELS,
+                             RAM_BUDGET_BYTES, BASIS_BUDGET_BYTES)
+    source = args.sample if (Path(args.sample) / "maps.json").exists() else f"--resolution {args.resolution}"
+    check_memory(estimate, f"demo of {w:,} x {h:,} texels ({source}) on {rig.name}",
+                 "use a lower --resolution or a larger --binning")
+
+
 def run(args: argparse.Namespace) -> int:
     from app.cli.common import torch_device
     from pipeline.demo import run_demo_steps
 
+    check_memory(args)
     for ev in run_demo_steps(args.out, args.sample, rig=args.rig, model=args.model,
                              resolution=args.resolution, binning=args.binning, seed=args.seed,
                              device=torch_device(args.torch_device), decode=args.decode):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 FORMAT_HELP = ("gltf: a textured quad (.glb self-contained, or .gltf with .bin and PNGs), "
                "metal-rough + KHR_materials_anisotropy + KHR_materials_specular; "
@@ -40,12 +41,31 @@ def load_source(text: str, resolution: int):
     return load_sample(text, resolution)
 
 
+def check_memory(args: argparse.Namespace) -> None:
+    """Refuse, before building or reading the maps, an export beyond the memory budget."""
+    from pipeline.acquisition.samples import SAMPLE_NAMES, TARGET_NAMES
+    from pipeline.memory_budget import check_memory, export_estimate, sample_texels, source_estimate
+
+    size = sample_texels(args.maps, args.resolution)
+    if size is None:
+        return
+    w, h = size
+    texels = w * h
+    builtin = args.maps in SAMPLE_NAMES + TARGET_NAMES
+    what = (f"export{' --check' if args.check else ''} of {w:,} x {h:,} texels"
+            + (f" (--resolution {args.resolution})" if builtin else f" ({args.maps})"))
+    advice = "use a lower --resolution" if builtin else "export smaller maps"
+    if args.check:
+        advice += " or leave out --check"
+    check_memory(max(source_estimate(texels), export_estimate(texels, args.check)), what, advice)
+
+
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from app.cli.common import print_json
-    from pipeline.export import export_maps
+    from pipeline.export import check_output, export_maps
 
+    check_output(args.fmt, Path(args.out))  # before the maps are built or read
+    check_memory(args)
     maps = load_source(args.maps, args.resolution)
     written = export_maps(maps, args.fmt, Path(args.out), png_bits=args.png_bits)
     result: dict = {"format": args.fmt, "written": str(written), "size": list(maps.shape[::-1])}

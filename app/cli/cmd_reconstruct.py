@@ -18,7 +18,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "lumitexel with the session's model (OLAT sessions are fitted directly), fit anisotropic GGX and "
         "a local frame, refine the fit against the photographs themselves, and write a maps folder. "
         "Work is saved per chunk under MAPS/.partial, so running "
-        "the same command again after an interruption resumes.")
+        "the same command again after an interruption resumes. The maps replace MAPS whole at the end "
+        "(never a mix of two runs); one reconstruction writes MAPS at a time; a job whose estimated "
+        "memory exceeds the budget (LUMISTAGE_MEMORY_LIMIT, else 80% of the available memory) is refused "
+        "before it starts (docs/reliability.md).")
     p.add_argument("session", help="session folder (manifest.json)")
     p.add_argument("--out", required=True, help="maps folder to write")
     p.add_argument("--resolution", type=int, default=None,

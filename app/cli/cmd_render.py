@@ -25,12 +25,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.cli.common import output_path
     from pipeline.exr import write_exr
-    from pipeline.maps.render import display_image, parse_light, parse_vec3, render_maps
+    from pipeline.maps.render import (
+        DEFAULT_CHUNK_TEXELS,
+        check_exposure,
+        check_render_memory,
+        display_image,
+        parse_light,
+        parse_vec3,
+        render_maps,
+    )
     from pipeline.maps.svbrdf import load_maps
+    from pipeline.memory_budget import maps_folder_size
     from pipeline.physics.layout_image import write_png
 
+    check_exposure(args.exposure, "--exposure")  # before the render, not after it
     light = parse_light(args.light)
     view = parse_vec3(args.view, "--view")
+    size = maps_folder_size(args.maps)
+    if size is not None:  # before the maps are read: reading them is part of the estimate
+        check_render_memory(*size, light.points().powers.size, DEFAULT_CHUNK_TEXELS, args.maps)
     out = output_path(args.out, (".exr", ".png"))
     maps = load_maps(args.maps)
     img = render_maps(maps, light, view)

@@ -25,13 +25,15 @@ def run_serve(args: argparse.Namespace) -> int:
     import time
 
     from pipeline.device import start_virtual_controller
+    from pipeline.device.protocol import MAX_SLOTS
     from pipeline.errors import LumistageError
     from pipeline.physics.rig import load_rig
 
     if not 0 <= args.port <= 65535:
         raise LumistageError(f"--port: {args.port} is not a TCP port (0..65535)")
-    if not 1 <= args.slots <= 0xFFFE:
-        raise LumistageError(f"--slots: {args.slots} is not in 1..65534")
+    if not 1 <= args.slots <= MAX_SLOTS:
+        raise LumistageError(f"--slots: {args.slots} is not in 1..{MAX_SLOTS} "
+                             "(a STATUS reply must fit one frame)")
     rig = load_rig(args.rig)
     def on_term(signum: int, frame: object) -> None:
         raise KeyboardInterrupt

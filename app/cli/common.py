@@ -52,14 +52,35 @@ def output_path(text: str, suffixes: tuple[str, ...] = ()) -> Path:
     return path
 
 
+def valid_torch_devices() -> list[str]:
+    """The ``--device-torch`` values this machine can run: auto, cpu and each CUDA device."""
+    import torch
+
+    names = ["auto", "cpu"]
+    if torch.cuda.is_available():
+        names += ["cuda", *(f"cuda:{i}" for i in range(torch.cuda.device_count()))]
+    return names
+
+
 def torch_device(name: str) -> str:
     """'auto' gives CUDA when present, else the CPU; an explicit name is checked."""
     import torch
 
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise LumistageError("CUDA was asked for but no CUDA device is available")
+    valid = ", ".join(valid_torch_devices())
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError, ValueError):
+        raise LumistageError(f"--device-torch {name!r} is not a device (valid here: {valid})") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise LumistageError(f"CUDA was asked for but no CUDA device is available (valid here: {valid})")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise LumistageError(f"--device-torch {name!r}: this machine has {torch.cuda.device_count()} "
+                             f"CUDA device(s) (valid here: {valid})")
+    if device.type not in ("cpu", "cuda"):  # meta, mps, xla ...: Lumistage computes on CPU or CUDA
+        raise LumistageError(f"--device-torch {name!r}: Lumistage runs on the CPU or CUDA "
+                             f"(valid here: {valid})")
     return name
 
 

@@ -29,17 +29,24 @@ def qt_app() -> QApplication:
     return app  # type: ignore[return-value]
 
 
-def run_studio(maps: str | None = None, connect_virtual: bool = True) -> int:
-    """Open the window (straight into Preview when ``maps`` is given) and run the event loop."""
+def open_window(maps: str | None = None, connect_virtual: bool = True, **kwargs):
+    """The main window, shown: the technician's studio, or for ``maps`` the artist's view of that
+    folder (Preview and Export; a bad folder is said in the window)."""
     from pathlib import Path
 
-    from app.studio.display import require_display
     from app.studio.main_window import MainWindow
+
+    window = MainWindow(connect_virtual=connect_virtual and not maps,
+                        maps=Path(maps) if maps else None, **kwargs)
+    window.show()
+    return window
+
+
+def run_studio(maps: str | None = None, connect_virtual: bool = True) -> int:
+    """Open the window (the artist's view of ``maps`` when given) and run the event loop."""
+    from app.studio.display import require_display
 
     require_display()
     app = qt_app()
-    window = MainWindow(connect_virtual=connect_virtual)
-    window.show()
-    if maps:
-        window.open_maps(Path(maps))
+    window = open_window(maps, connect_virtual)  # noqa: F841 (kept alive while the loop runs)
     return app.exec()

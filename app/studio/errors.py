@@ -30,40 +30,48 @@ class ErrorReport:
     message: str
     details: str = ""
     internal: bool = False
+    source: str = ""  # the job that failed: its next success resolves the report
 
 
-def describe(exc: BaseException, context: str = "") -> ErrorReport:
+def describe(exc: BaseException, context: str = "", source: str = "") -> ErrorReport:
     """Turn an exception into the message a technician can act on."""
     title = context or "Error"
     details = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
     if isinstance(exc, CancelledError):
-        return ErrorReport(title, f"cancelled: {exc}" if str(exc) else "cancelled", details)
-    if isinstance(exc, LumistageError):
-        return ErrorReport(title, str(exc), details)
-    if isinstance(exc, OSError):
-        return ErrorReport(title, str(exc), details)
+        return ErrorReport(title, f"cancelled: {exc}" if str(exc) else "cancelled", details, source=source)
+    if isinstance(exc, LumistageError | OSError):
+        return ErrorReport(title, str(exc), details, source=source)
     text = str(exc) or "(no message)"
-    return ErrorReport(title, f"internal error: {type(exc).__name__}: {text}", details, internal=True)
+    return ErrorReport(title, f"internal error: {type(exc).__name__}: {text}", details, internal=True,
+                       source=source)
 
 
 class ErrorSink(QObject):
-    """Collects every error; the main window shows ``reported`` in the log, status bar and a dialog."""
+    """Collects every error; the main window shows ``reported`` in its error bar and the log."""
 
     reported = Signal(object)  # ErrorReport, always delivered on the GUI thread
+    resolved = Signal(str)  # a job succeeded: its earlier report no longer holds
     _incoming = Signal(object)
+    _resolving = Signal(str)
 
     def __init__(self, parent: QObject | None = None) -> None:
         super().__init__(parent)
         self.history: list[ErrorReport] = []
+        # Both queued, so a success is delivered after any report of the same job sent before it.
         self._incoming.connect(self._deliver, Qt.ConnectionType.QueuedConnection)
+        self._resolving.connect(self.resolved, Qt.ConnectionType.QueuedConnection)
         self._old_excepthook = None
         self._old_threading_hook = None
 
-    def report(self, exc: BaseException, context: str = "") -> ErrorReport:
-        """Report an exception from any thread."""
-        rep = describe(exc, context)
+    def report(self, exc: BaseException, context: str = "", source: str = "") -> ErrorReport:
+        """Report an exception from any thread; ``source`` names the job, for ``resolve``."""
+        rep = describe(exc, context, source)
         self.report_message(rep)
         return rep
+
+    def resolve(self, source: str) -> None:
+        """The job ``source`` worked this time: a shown report of it is out of date."""
+        self._resolving.emit(source)
 
     def report_message(self, rep: ErrorReport) -> None:
         if rep.internal:

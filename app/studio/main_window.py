@@ -27,6 +27,7 @@ from PySide6.QtWidgets import (
 
 from app.studio.context import StudioContext
 from app.studio.errors import ErrorReport, ErrorSink
+from app.studio.focus import FocusKeeper
 from app.studio.log_panel import LogPanel, file_handler
 from app.studio.panels.base import Panel
 from app.studio.session_state import STEPS, Step, StudioState
@@ -62,6 +63,12 @@ def warm_up(token) -> list[str]:
     return missing
 
 
+def maps_name(folder: Path) -> str:
+    """A maps folder for people: ``session/maps`` when it is a session's ``maps``."""
+    folder = Path(folder)
+    return f"{folder.parent.name}/{folder.name}" if folder.name == "maps" else folder.name
+
+
 def build_panels(ctx: StudioContext) -> dict[Step, Panel]:
     from app.studio.panels.calibrate_panel import CalibratePanel
     from app.studio.panels.capture_panel import CapturePanel
@@ -76,11 +83,19 @@ def build_panels(ctx: StudioContext) -> dict[Step, Panel]:
     return {cls.step: cls(ctx) for cls in classes}
 
 
+ARTIST_STEPS = (Step.PREVIEW, Step.EXPORT)  # what `lumistage open MAPS` shows: no rig, no capture
+
+
 class MainWindow(QMainWindow):
+    """``maps``: open this maps folder for an artist (``lumistage open``): only Preview and Export,
+    no rig loaded and nothing connected, until View ▸ All steps."""
+
     def __init__(self, settings: Settings | None = None, connect_virtual: bool = True,
-                 install_hooks: bool = True, log_to_file: bool = True) -> None:
+                 install_hooks: bool = True, log_to_file: bool = True, maps: Path | None = None) -> None:
         super().__init__()
-        self.setWindowTitle("Lumistage studio")
+        self.artist = maps is not None
+        self._shown_error: ErrorReport | None = None
+        self._remembered: Path | None = None  # the session last added to Recent sessions
         self.settings = settings or Settings()
         self.sink = ErrorSink(self)
         self.state = StudioState(self)
@@ -155,7 +170,8 @@ class MainWindow(QMainWindow):
         dock = QDockWidget("Log", self)
         dock.setObjectName("log")
         dock.setWidget(self.log_panel)
-        dock.setFeatures(QDockWidget.DockWidgetFeature.DockWidgetMovable
+        dock.setFeatures(QDockWidget.DockWidgetFeature.DockWidgetClosable
+                         | QDockWidget.DockWidgetFeature.DockWidgetMovable
                          | QDockWidget.DockWidgetFeature.DockWidgetFloatable)
         self.addDockWidget(Qt.DockWidgetArea.BottomDockWidgetArea, dock)
         self.log_dock = dock
@@ -163,22 +179,49 @@ class MainWindow(QMainWindow):
 
         self.state.step_changed.connect(self._step_changed)
         self.state.session_changed.connect(lambda _f: self._update_session())
+        self.state.maps_changed.connect(lambda _f: self._update_session())
         self.sink.reported.connect(self.show_error)
+        self.sink.resolved.connect(self._resolved)
         self.pool.active_changed.connect(self._jobs_changed)
+        self.focus_keeper = FocusKeeper(park=self.step_list, parent=self)
         self._build_menus()
         self._update_session()
         self.resize(1280, 900)
         geometry = self.settings.get("geometry")
         if geometry:
             self.restoreGeometry(geometry)
-        self.step_list.setCurrentRow(0)
         self.statusBar().showMessage("ready")
         self.ctx.run("warm-up", warm_up, on_return=self._warmed_up, context="Starting")
-        # start on the remembered rig, connected to the virtual rig by default
+        if self.artist:
+            self._show_steps(ARTIST_STEPS)
+            self.show_step(Step.PREVIEW)
+            QTimer.singleShot(0, self, lambda: self.open_maps(Path(maps)))
+            return
+        self.step_list.setCurrentRow(0)
+        self._start_rig(connect_virtual)
+
+    def _start_rig(self, connect_virtual: bool) -> None:
+        """Start on the remembered rig, connected to the virtual rig by default."""
         rig_panel = self.panels[Step.RIG]
-        QTimer.singleShot(0, lambda: rig_panel.select_rig(self.settings.get("rig")))
+        QTimer.singleShot(0, self, lambda: rig_panel.select_rig(self.settings.get("rig")))
         if connect_virtual and self.settings.get("device_url") == "virtual":
             QTimer.singleShot(0, rig_panel.connect_device)
+
+    def _show_steps(self, steps: tuple[Step, ...]) -> None:
+        for i, step in enumerate(STEPS):
+            self.step_list.setRowHidden(i, step not in steps)
+            self.step_actions[step].setEnabled(step in steps)
+
+    def show_all_steps(self) -> None:
+        """Leave the artist's view: every step, and the remembered rig (nothing is connected)."""
+        if not self.artist:
+            return
+        self.artist = False
+        self._show_steps(STEPS)
+        self.all_steps_action.setEnabled(False)
+        if self.state.rig is None:
+            self._start_rig(connect_virtual=False)
+        self._update_session()
 
     # -- menus and shortcuts -----------------------------------------------------------
     def _build_menus(self) -> None:
@@ -205,12 +248,14 @@ class MainWindow(QMainWindow):
         quit_action.triggered.connect(self.close)
         file_menu.addAction(quit_action)
         step_menu = self.menuBar().addMenu("&Steps")
+        self.step_actions: dict[Step, QAction] = {}
         for i, step in enumerate(STEPS):
             action = QAction(f"&{i + 1} {step.value}", self)
             action.setShortcut(QKeySequence(f"Ctrl+{i + 1}"))
             action.triggered.connect(lambda _c=False, s=step: self.show_step(s))
             step_menu.addAction(action)
             self.addAction(action)
+            self.step_actions[step] = action
         cancel = QAction("Cancel running jobs", self)
         cancel.setShortcut(QKeySequence("Ctrl+."))
         cancel.setStatusTip("Ask every running job to stop at its next step")
@@ -218,7 +263,14 @@ class MainWindow(QMainWindow):
         step_menu.addSeparator()
         step_menu.addAction(cancel)
         view_menu = self.menuBar().addMenu("&View")
-        view_menu.addAction(self.log_dock.toggleViewAction())
+        self.log_action = self.log_dock.toggleViewAction()
+        self.log_action.setStatusTip("Show or hide the log")
+        view_menu.addAction(self.log_action)
+        self.all_steps_action = QAction("&All steps (rig, calibration, capture)", self)
+        self.all_steps_action.setStatusTip("Show the technician's steps too")
+        self.all_steps_action.triggered.connect(self.show_all_steps)
+        self.all_steps_action.setEnabled(self.artist)
+        view_menu.addAction(self.all_steps_action)
 
     def _fill_recent(self) -> None:
         self.recent_menu.clear()
@@ -257,6 +309,7 @@ class MainWindow(QMainWindow):
             self.open_session(Path(folder))
 
     def open_session(self, folder: Path) -> None:
+        self.show_all_steps()  # a session is a technician's: its capture and reconstruction
         self.panels[Step.CAPTURE].open_session(folder)
 
     def open_maps_dialog(self) -> None:
@@ -273,14 +326,24 @@ class MainWindow(QMainWindow):
         self._fill_recent()
 
     def _update_session(self) -> None:
-        folder = self.state.session_folder
-        if folder is None:
+        folder, maps = self.state.session_folder, self.state.maps_folder
+        if folder is not None:
+            self.session_label.setText(f"<b>Session:</b> {folder.name} &nbsp; <small>{folder}</small>")
+            if folder != self._remembered:
+                self._remembered = folder
+                self.remember_session(folder)
+            title = folder.name
+        elif self.artist:
+            self.session_label.setText(f"<b>Maps:</b> {maps_name(maps)} &nbsp; <small>{maps}</small>"
+                                       if maps is not None else "<b>Maps:</b> none open (File ▸ Open maps, "
+                                       "Ctrl+Shift+O)")
+            title = maps_name(maps) if maps is not None else ""
+        else:
             self.session_label.setText("<b>Session:</b> none yet — it is created in step 4, Capture "
                                        "(or File ▸ Open session, Ctrl+O)")
-        else:
-            self.session_label.setText(f"<b>Session:</b> {folder.name} &nbsp; <small>{folder}</small>")
-            self.remember_session(folder)
-        self.setWindowTitle(f"Lumistage studio — {self.state.session_name}")
+            title = ""
+        # The platform appends the application's display name ("… — Lumistage studio") itself.
+        self.setWindowTitle(title)
 
     def _warmed_up(self, missing: list[str]) -> None:
         if missing:
@@ -288,13 +351,20 @@ class MainWindow(QMainWindow):
 
     # -- errors and jobs ---------------------------------------------------------------
     def show_error(self, rep: ErrorReport) -> None:
+        """One place on screen (and the log): the error bar; the panels only say what to do."""
+        self._shown_error = rep
         self.error_label.setText(f"<b>{rep.title}:</b> {rep.message}")
         self.error_label.setToolTip(rep.details[-3000:] if rep.details else rep.message)
         self.error_box.setVisible(True)
-        self.statusBar().showMessage(f"{rep.title}: {rep.message}", 15000)
 
     def dismiss_error(self) -> None:
+        self._shown_error = None
         self.error_box.setVisible(False)
+
+    def _resolved(self, source: str) -> None:
+        """A job that failed has worked since: its error no longer describes the studio."""
+        if self._shown_error is not None and self._shown_error.source == source:
+            self.dismiss_error()
 
     def _jobs_changed(self, n: int) -> None:
         names = ", ".join(sorted({w.name for w in self.pool.active}))
@@ -303,6 +373,8 @@ class MainWindow(QMainWindow):
     # -- quit --------------------------------------------------------------------------
     def closeEvent(self, event: QCloseEvent) -> None:
         log.info("quitting: waiting for %d job(s)", len(self.pool.active))
+        self.ctx.closed = True
+        self.focus_keeper.detach()
         for panel in self.panels.values():
             panel.shutdown()
         self.pool.shutdown()

@@ -12,6 +12,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from PySide6.QtCore import QObject, Signal
 
 log = logging.getLogger("lumistage.studio")
@@ -47,6 +48,7 @@ class StudioState(QObject):
     session_changed = Signal(object)  # Path or None
     maps_changed = Signal(object)  # Path or None
     calibration_changed = Signal(object)  # Path or None
+    device_patterns_changed = Signal()  # what the controller's pattern slots hold changed
 
     def __init__(self, parent: QObject | None = None) -> None:
         super().__init__(parent)
@@ -58,7 +60,9 @@ class StudioState(QObject):
         self.session_folder: Path | None = None
         self.maps_folder: Path | None = None
         self.calibration_path: Path | None = None
-        self.patterns_uploaded = False
+        # The 8-bit patterns known to be in the controller's slots 0..n-1 (None: unknown). Every
+        # panel that writes slots says so here, so the Patterns mark follows the device.
+        self.device_patterns: np.ndarray | None = None
         self.steps: dict[Step, tuple[StepState, str]] = {
             s: (StepState.NOT_STARTED, "") for s in STEPS}
 
@@ -80,7 +84,27 @@ class StudioState(QObject):
 
     def set_device(self, client: Any, url: str = "", virtual: Any = None) -> None:
         self.client, self.device_url, self.virtual = client, url, virtual
+        self.set_device_patterns(None)  # a (re)connected controller holds nothing we verified
         self.device_changed.emit(client)
+
+    def set_device_patterns(self, patterns: np.ndarray | None) -> None:
+        """The patterns now verified in slots 0..n-1 (None: unknown or overwritten)."""
+        self.device_patterns = None if patterns is None else np.array(patterns, dtype=np.uint8)
+        self.device_patterns_changed.emit()
+
+    def note_slot_written(self, slot: int, values: np.ndarray) -> None:
+        """One slot was overwritten (Show pattern, Preview): the set stays only if it is unchanged."""
+        held = self.device_patterns
+        if held is not None and slot < len(held) and not np.array_equal(held[slot], values):
+            self.set_device_patterns(None)
+
+    @property
+    def patterns_uploaded(self) -> bool:
+        """Whether the loaded model's patterns are what the controller holds."""
+        held, model = self.device_patterns, self.model
+        if held is None or model is None or self.client is None:
+            return False
+        return bool(np.array_equal(held, model.patterns_uint8()))
 
     def set_model(self, model: Any) -> None:
         self.model = model
@@ -117,4 +141,5 @@ class StudioState(QObject):
                 log.warning("closing the device: %s", exc)
         if virtual is not None:
             virtual.stop()
+        self.set_device_patterns(None)
         self.device_changed.emit(None)

@@ -145,6 +145,7 @@ class WorkerPool(QObject):
         self.pool = QThreadPool(self)
         self.pool.setMaxThreadCount(max_threads)
         self.active: list[Worker] = []
+        self.closed = False  # shut down: finished reports still queued are dropped
 
     def start(self, worker: Worker) -> Worker:
         self.active.append(worker)
@@ -154,6 +155,8 @@ class WorkerPool(QObject):
         return worker
 
     def _forget(self, worker: Worker) -> None:
+        if self.closed:
+            return
         if worker in self.active:
             self.active.remove(worker)
             self.active_changed.emit(len(self.active))
@@ -169,6 +172,7 @@ class WorkerPool(QObject):
         """Cancel every worker and wait for them (called on quit); True when all stopped."""
         self.cancel_all()
         ok = self.pool.waitForDone(timeout_ms)
+        self.closed = True
         self.active = [w for w in self.active if not w.done.is_set()]
         if not ok:
             log.error("workers still running after %d ms: %s", timeout_ms,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import math
 import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
@@ -127,9 +128,12 @@ class _Display:
         self.controller.show(slot)
 
 
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)  # no space left, or the user's quota used up
+
+
 def _write_failure(exc: OSError, session: Session, index: int) -> LumistageError:
     done = len(session.completed())
-    why = "the disk is full" if exc.errno == errno.ENOSPC else str(exc)
+    why = "the disk is full" if exc.errno in DISK_FULL else str(exc)
     return LumistageError(f"could not write image {index} of {session.folder}: {why}; the {done} images "
                           "already written are intact; free space and run the capture again with --resume")
 
@@ -144,6 +148,9 @@ def run_capture(session: Session, camera: Camera, controller: LedController, *,
     if (camera.width, camera.height) != (w, h):
         raise LumistageError(f"camera delivers {camera.width}x{camera.height} images but session "
                              f"{session.folder} holds {w}x{h}")
+    if not 0 < camera.counts_per_unit_s < math.inf:  # radiance = counts / this: a zero or negative gain
+        raise LumistageError(f"camera counts_per_unit_s is {camera.counts_per_unit_s} (gain {camera.gain}); "
+                             "it must be positive")
     session.acquire_lock()
     try:
         problems = session.verify(repair=True)

@@ -13,14 +13,18 @@ Folder layout (format ``lumistage-session`` version 1, docs/session.md)::
 Every write is atomic (temporary file, then rename) and the manifest is rewritten after
 each image, so a crash loses at most the image in flight. ``verify`` re-hashes the files
 the manifest lists and forgets any that are missing or changed, so they are captured again.
+Reading keeps the manifest's promises: every file it names lies inside the folder, and
+``image``/``flags`` check each file's SHA-256 (on the bytes they decode) and its size.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import shutil
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any
 
 import numpy as np
@@ -105,12 +109,95 @@ def _with_relative_path(info: dict[str, Any] | None, folder: Path) -> dict[str, 
     return {**info, "path_from_session": rel}
 
 
+def check_new_session_folder(folder: str | Path) -> None:
+    """Refuse to create a session where it could overwrite something: the folder must be new or empty."""
+    folder = Path(folder)
+    if (folder / MANIFEST).exists():
+        raise LumistageError(f"{folder}: already holds a session (use --resume to finish it)")
+    if folder.exists() and not folder.is_dir():
+        raise LumistageError(f"{folder}: is a file, not a folder for a session")
+    if folder.is_dir() and any(folder.iterdir()):
+        raise LumistageError(f"{folder}: is not empty and is not a Lumistage session (no {MANIFEST}); "
+                             "capture into a new or empty folder")
+
+
+def _checked_patterns(patterns: np.ndarray | None, rig: Rig) -> np.ndarray:
+    if patterns is None:
+        raise LumistageError("a patterns session needs the patterns")
+    p = np.asarray(patterns)
+    if p.dtype != np.uint8 or p.ndim != 2 or p.shape[1] != rig.num_leds or p.shape[0] == 0:
+        raise LumistageError(f"patterns must be uint8 (#, {rig.num_leds}), got {p.dtype} {p.shape}")
+    return p
+
+
+def _discard(folder: Path, existed: bool) -> None:
+    """Undo a failed ``Session.create``: the folder was new or empty, so all it holds is ours."""
+    for child in folder.iterdir() if folder.is_dir() else ():
+        if child.is_dir() and not child.is_symlink():
+            shutil.rmtree(child, ignore_errors=True)
+        else:
+            child.unlink(missing_ok=True)
+    if not existed:
+        with contextlib.suppress(OSError):
+            folder.rmdir()
+
+
+def _inside(manifest: Path, name: str, value: Any) -> str:
+    """``value``, a manifest's file name, if it is a relative path that stays inside the session folder."""
+    if isinstance(value, str) and value:
+        posix, windows = PurePosixPath(value), PureWindowsPath(value)
+        # both flavours: a session written on one system is read on the other
+        if not (posix.is_absolute() or windows.drive or windows.root or ".." in windows.parts):
+            return value
+    raise FileFormatError(manifest, name, f"{value!r} is not a path inside the session folder")
+
+
+def _check_file_names(doc: dict[str, Any], manifest: Path) -> None:
+    """Every file the manifest names must lie inside the session folder (no ../, no absolute path)."""
+    for i, rec in enumerate(doc["images"]):
+        _inside(manifest, f"images[{i}].file", rec["file"])
+        _inside(manifest, f"images[{i}].flags_file", rec["flags_file"])
+    for name in ("rig", "patterns"):
+        section = doc.get(name)
+        if isinstance(section, dict) and "file" in section:
+            _inside(manifest, f"{name}.file", section["file"])
+    olat_rig = (doc.get("olat") or {}).get("rig")
+    if isinstance(olat_rig, dict) and "file" in olat_rig:
+        _inside(manifest, "olat.rig.file", olat_rig["file"])
+    if doc.get("ground_truth") is not None:
+        _inside(manifest, "ground_truth", doc["ground_truth"])
+
+
+_IMAGES_PLACEHOLDER = "\u0000images\u0000"
+
+
+def manifest_text(doc: dict[str, Any], lines: dict[int, tuple[Any, str]] | None = None) -> str:
+    """The manifest as JSON with one line per image record (the same JSON document).
+
+    The manifest is rewritten after every image, so encoding every record each time made a
+    capture quadratic in its image count: a 2,560-image OLAT spent most of its time in
+    ``json.dumps``. ``lines`` caches each record's encoded line (keyed by index, valid while
+    the record object is the same), so a rewrite encodes only the new record.
+    """
+    cache = {} if lines is None else lines
+    parts = []
+    for rec in doc.get("images", []):
+        hit = cache.get(rec["index"])
+        if hit is None or hit[0] is not rec:
+            hit = cache[rec["index"]] = (rec, "  " + json.dumps(rec))
+        parts.append(hit[1])
+    head = json.dumps({**doc, "images": _IMAGES_PLACEHOLDER}, indent=1)
+    records = "[\n" + ",\n".join(parts) + "\n ]" if parts else "[]"
+    return head.replace(json.dumps(_IMAGES_PLACEHOLDER), records) + "\n"
+
+
 class Session:
     """A session folder with its validated manifest; the writer methods keep it consistent."""
 
     def __init__(self, folder: Path, manifest: dict[str, Any]) -> None:
         self.folder = folder
         self.manifest = manifest
+        self._record_lines: dict[int, tuple[Any, str]] = {}  # manifest_text's cache
 
     # ------------------------------------------------------------------ creation and opening
 
@@ -119,16 +206,15 @@ class Session:
                camera_model: PinholeCamera, patterns: np.ndarray | None = None, olat_rig: Rig | None = None,
                olat_value: int = 255, model: dict[str, Any] | None = None,
                ground_truth: SvbrdfMaps | None = None, calibration: str | Path | None = None) -> Session:
+        """A new session in ``folder`` (new or empty). Everything is checked before the first write,
+        and a failed creation removes what it wrote, so a retry finds the folder as it was."""
         folder = Path(folder)
-        if (folder / MANIFEST).exists():
-            raise LumistageError(f"{folder}: already holds a session (use --resume to finish it)")
+        check_new_session_folder(folder)
         if kind not in KINDS:
             raise LumistageError(f"session kind must be one of {KINDS}, got {kind!r}")
         if not isinstance(camera_model, PinholeCamera):
             raise LumistageError("a session needs the camera's pixel-to-plane model (calibrate the camera, "
                                  "or use the rig file's camera)")
-        (folder / "images").mkdir(parents=True, exist_ok=True)
-        atomic_write_json(folder / "rig.json", rig.source)
         doc: dict[str, Any] = {
             "format": SESSION_FORMAT, "version": SESSION_VERSION, "kind": kind,
             "created_utc": utc_now(), "updated_utc": utc_now(), "complete": False,
@@ -140,30 +226,37 @@ class Session:
             "exposure": None, "calibration": None, "ground_truth": None, "images": [],
         }
         if kind == "patterns":
-            if patterns is None:
-                raise LumistageError("a patterns session needs the patterns")
-            p = np.asarray(patterns)
-            if p.dtype != np.uint8 or p.ndim != 2 or p.shape[1] != rig.num_leds:
-                raise LumistageError(f"patterns must be uint8 (#, {rig.num_leds}), got {p.dtype} {p.shape}")
-            write_patterns(folder / "patterns.json", p, rig)
-            doc["patterns"] = {"file": "patterns.json", "sha256": sha256_file(folder / "patterns.json"),
-                               "count": int(p.shape[0])}
+            p = _checked_patterns(patterns, rig)
             doc["num_images"] = int(p.shape[0])
         else:
             orig = olat_rig or rig
             leds = olat_led_indices(rig, orig)
-            atomic_write_json(folder / "olat_rig.json", orig.source)
             doc["olat"] = {"rig": {"name": orig.name, "hash": orig.hash, "file": "olat_rig.json"},
                            "device_leds": leds.tolist(), "value": int(olat_value)}
             doc["num_images"] = int(leds.size)
-        if ground_truth is not None:
-            save_maps(ground_truth, folder / "ground_truth")
-            doc["ground_truth"] = "ground_truth"
         if calibration is not None:
             cal = Path(calibration)
+            if not cal.is_file():
+                raise LumistageError(f"{cal}: calibration file not found")
             doc["calibration"] = _with_relative_path({"path": str(cal.resolve()), "sha256": sha256_file(cal)},
                                                      folder)
-        atomic_write_json(folder / MANIFEST, doc)
+        existed = folder.exists()
+        try:
+            (folder / "images").mkdir(parents=True, exist_ok=True)
+            atomic_write_json(folder / "rig.json", rig.source)
+            if kind == "patterns":
+                write_patterns(folder / "patterns.json", p, rig)
+                doc["patterns"] = {"file": "patterns.json", "sha256": sha256_file(folder / "patterns.json"),
+                                   "count": int(p.shape[0])}
+            else:
+                atomic_write_json(folder / "olat_rig.json", orig.source)
+            if ground_truth is not None:
+                save_maps(ground_truth, folder / "ground_truth")
+                doc["ground_truth"] = "ground_truth"
+            atomic_write_json(folder / MANIFEST, doc)
+        except BaseException:
+            _discard(folder, existed)
+            raise
         return cls.open(folder)
 
     @classmethod
@@ -198,6 +291,7 @@ class Session:
             leds = field(doc, path, "olat.device_leds", list)
             if len(leds) != n:
                 raise FileFormatError(path, "olat.device_leds", f"has {len(leds)} entries for {n} images")
+        _check_file_names(doc, path)
         return cls(folder, doc)
 
     # ------------------------------------------------------------------ reading
@@ -273,18 +367,36 @@ class Session:
         return [i for i in range(self.num_images) if i not in done]
 
     def image(self, index: int) -> np.ndarray:
-        from pipeline.exr import read_exr
-
+        """Radiance (H, W, 3) float32 of image ``index``, checked against the manifest."""
         rec = self.records().get(index)
         if rec is None:
             raise LumistageError(f"{self.folder}: image {index} has not been captured")
-        return read_exr(self.folder / rec.file)
+        return self._read_checked(index, rec.file, rec.sha256)
 
     def flags(self, index: int) -> np.ndarray:
-        from pipeline.exr import read_exr
+        """Flags (H, W, 3) uint8 of image ``index`` (SATURATED, DARK), checked against the manifest."""
+        rec = self.records().get(index)
+        if rec is None:
+            raise LumistageError(f"{self.folder}: image {index} has not been captured")
+        return self._read_checked(index, rec.flags_file, rec.flags_sha256).astype(np.uint8)
 
-        rec = self.records()[index]
-        return read_exr(self.folder / rec.flags_file).astype(np.uint8)
+    def _read_checked(self, index: int, name: str, sha256: str) -> np.ndarray:
+        """An image file the manifest lists, refused unless its SHA-256 and size are what was recorded."""
+        from pipeline.exr import read_exr_hashed
+
+        path = self.folder / name
+        image, digest = read_exr_hashed(path)  # one read: hashed and decoded from the same bytes
+        if digest != sha256:
+            raise FileFormatError(path, "", f"does not match the SHA-256 {MANIFEST} recorded for image "
+                                  f"{index} (changed since capture); retake it with lumistage capture "
+                                  f"--resume --out {self.folder}")
+        w, h = self.image_size()
+        if image.shape != (h, w, 3):
+            got = f"{image.shape[1]}x{image.shape[0]}" if image.ndim >= 2 else str(image.shape)
+            channels = image.shape[2] if image.ndim == 3 else 1
+            raise FileFormatError(path, "", f"is {got} with {channels} channel(s) but the session's camera "
+                                  f"takes {w}x{h} RGB images")
+        return image
 
     def image_stack(self) -> np.ndarray:
         """(#images, H, W, 3) float32; the session must be complete."""
@@ -329,7 +441,7 @@ class Session:
 
     def _save(self) -> None:
         self.manifest["updated_utc"] = utc_now()
-        atomic_write_json(self.folder / MANIFEST, self.manifest)
+        atomic_write_text(self.folder / MANIFEST, manifest_text(self.manifest, self._record_lines))
 
     def set_exposure(self, settings: dict[str, Any]) -> None:
         self.manifest["exposure"] = settings
@@ -392,29 +504,61 @@ class Session:
     # ------------------------------------------------------------------ single writer
 
     def acquire_lock(self) -> None:
-        """Refuse a second capture into the same folder; a dead owner's lock is taken over."""
+        """Refuse a second capture into the same folder; a dead owner's lock is taken over.
+
+        The lock holds the owner's pid and, where the system says (Linux), its start time, so a
+        lock whose pid now belongs to another process (the owner died, the pid was reused) is
+        recognised as stale instead of blocking the session for good.
+        """
         path = self.folder / LOCK
         if path.exists():
-            try:
-                pid = int(path.read_text().strip() or "0")
-            except (OSError, ValueError):
-                pid = 0
-            if pid and pid != os.getpid() and _pid_alive(pid):
+            pid, started = _read_lock(path)
+            if pid and pid != os.getpid() and _owner_alive(pid, started):
                 raise LumistageError(f"{self.folder}: capture process {pid} is still writing this session")
-        atomic_write_text(path, f"{os.getpid()}\n")
+        me = os.getpid()
+        atomic_write_text(path, f"{me} {_start_time(me) or ''}".strip() + "\n")
 
     def release_lock(self) -> None:
         (self.folder / LOCK).unlink(missing_ok=True)
 
 
+def _read_lock(path: Path) -> tuple[int, str | None]:
+    """(pid, start time or None) from a lock file; (0, None) when unreadable (then it is stale)."""
+    try:
+        fields = path.read_text().split()
+        return int(fields[0]), (fields[1] if len(fields) > 1 else None)
+    except (OSError, ValueError, IndexError):
+        return 0, None
+
+
+def _proc_stat(pid: int) -> list[str] | None:
+    """The fields of /proc/PID/stat after the command name (field 3 onwards), or None without /proc."""
+    try:  # the name, in parentheses, may itself hold spaces and parentheses
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+
+
+def _start_time(pid: int) -> str | None:
+    """When process ``pid`` started (clock ticks after boot, /proc/PID/stat field 22), where known."""
+    stat = _proc_stat(pid)
+    return stat[19] if stat and len(stat) > 19 else None
+
+
+def _owner_alive(pid: int, started: str | None) -> bool:
+    """Whether the process that wrote a lock still runs: same pid and, when recorded, same start time."""
+    if not _pid_alive(pid):
+        return False
+    now = _start_time(pid)
+    return started is None or now is None or now == started
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
-    except ProcessLookupError:
+    except (ProcessLookupError, OverflowError):  # no such process, or no such pid at all
         return False
     except PermissionError:
         return True
-    try:  # a zombie (killed, not yet reaped) is not alive
-        return "Z" not in Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
-    except OSError:
-        return True
+    stat = _proc_stat(pid)
+    return stat is None or "Z" not in stat[0]  # a zombie (killed, not yet reaped) is not alive

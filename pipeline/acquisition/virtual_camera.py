@@ -15,6 +15,7 @@ that the pipeline does not know (``true_color_matrix``, ``true_response``): the 
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -67,6 +68,12 @@ class VirtualCamera:
 
         if binning < 1:
             raise LumistageError(f"camera binning must be >= 1, got {binning}")
+        if not 0 < gain < math.inf:  # counts per unit radiance scale with it; capture divides by them
+            raise LumistageError(f"camera gain must be a positive number, got {gain}")
+        if not 0 < true_response < math.inf:
+            raise LumistageError(f"camera true_response must be a positive number, got {true_response}")
+        if seed < 0:
+            raise LumistageError(f"camera noise seed must be >= 0, got {seed}")
         model = camera_model or PinholeCamera.from_rig(rig.camera)
         self.width = max(1, model.width // binning)
         self.height = max(1, model.height // binning)

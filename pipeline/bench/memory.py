@@ -37,11 +37,13 @@ def peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def make_session(folder: Path, rig_name: str, num_patterns: int, size: int, seed: int = 0) -> Path:
-    """An untrained model and a complete size x size patterns session for it, under ``folder``."""
+def make_session(folder: Path, rig_name: str, num_patterns: int, size: int, seed: int = 0,
+                 widths: str | None = None) -> Path:
+    """An untrained model (the rig's default decoder, or ``widths``: a preset or 10 widths)
+    and a complete size x size patterns session for it, under ``folder``."""
     from pipeline.acquisition.geometry import PinholeCamera
     from pipeline.acquisition.session import Session
-    from pipeline.ldae.model import LdaeArchitecture, LdaeNet
+    from pipeline.ldae.model import LdaeArchitecture, LdaeNet, parse_widths
     from pipeline.ldae.modelio import load_model, save_model
     from pipeline.physics.lumitexel import RigTensors
     from pipeline.physics.rig import load_rig
@@ -49,7 +51,7 @@ def make_session(folder: Path, rig_name: str, num_patterns: int, size: int, seed
 
     rig = load_rig(rig_name)
     torch.manual_seed(seed)
-    net = LdaeNet(LdaeArchitecture(rig.num_leds, num_patterns))
+    net = LdaeNet(LdaeArchitecture(rig.num_leds, num_patterns, parse_widths(widths) if widths else ()))
     model_dir = save_model(folder / "model", net, rig, training={"untrained": "memory benchmark"},
                            step=0, metrics={})
     model = load_model(model_dir, rig)
@@ -98,17 +100,17 @@ def _reconstruct_peak(session: str, out: str, chunks: int, chunk_pixels: int, si
 
 def measure(folder: str | Path, rig_name: str = "kang2018", num_patterns: int = 32, size: int = 512,
             chunks: int = 2, chunk_pixels: int = 2048, device: str = "cpu",
-            log: Callable[[str], None] = print) -> dict[str, Any]:
+            log: Callable[[str], None] = print, widths: str | None = None) -> dict[str, Any]:
     """Make the session here, reconstruct in a fresh process (so its peak is its own)."""
     import multiprocessing
 
     folder = Path(folder)
     t0 = time.perf_counter()
-    session = make_session(folder, rig_name, num_patterns, size)
+    session = make_session(folder, rig_name, num_patterns, size, widths=widths)
     log(f"session of {size}x{size} px, {num_patterns} patterns on {rig_name} written in "
         f"{time.perf_counter() - t0:.0f} s; reconstructing {chunks} chunks of {chunk_pixels} pixels")
     with multiprocessing.get_context("spawn").Pool(1) as pool:
         r = pool.apply(_reconstruct_peak, (str(session), str(folder / "maps"), chunks, chunk_pixels, size,
                                            device, torch.get_num_threads()))
     return {"rig": rig_name, "num_patterns": num_patterns, "size": size, "chunk_pixels": chunk_pixels,
-            "device": device, **r}
+            "device": device, "widths": widths or "default", **r}

@@ -82,10 +82,15 @@ class LedControllerClient:
         except BaseException:
             client.close()
             raise
-        if client.device_info.protocol_version != p.PROTOCOL_VERSION:
+        info = client.device_info
+        if info.protocol_version != p.PROTOCOL_VERSION:
             client.close()
             raise DeviceError(f"the LED controller at {url} speaks protocol version "
-                              f"{client.device_info.protocol_version}; Lumistage speaks {p.PROTOCOL_VERSION}")
+                              f"{info.protocol_version}; Lumistage speaks {p.PROTOCOL_VERSION}")
+        problem = p.device_limits_problem(info.slots, info.max_payload)
+        if problem:  # refused now, not as a confusing failure in the first upload or STATUS
+            client.close()
+            raise DeviceError(f"the LED controller at {url} advertises {problem}")
         return client
 
     # ---- commands ----------------------------------------------------------------------

@@ -219,6 +219,29 @@ UPLOAD_ACK = struct.Struct("<HI")  # slot, bytes filled
 CHECKSUM_ACK = struct.Struct("<HII")  # slot, crc32, length
 LEDS_ON = struct.Struct("<I")
 
+# The smallest payload limit a device may advertise: one UPLOAD_PATTERN chunk of one LED value
+# (6 + 1 bytes; one SET_LEDS entry needs 3 + 3).
+MIN_DEVICE_PAYLOAD = UPLOAD_HEADER.size + 1
+# The most slots a device may have: its STATUS reply (the echoed command byte, the fixed
+# fields, a bit per slot) must fit one frame, and slot numbers stay below NO_SLOT.
+MAX_SLOTS = min(NO_SLOT - 1, (MAX_PAYLOAD - 1 - STATUS_ACK.size) * 8)  # 32,664
+
+
+def status_payload_size(slots: int) -> int:
+    """Bytes of the payload of a STATUS ACK for a device with ``slots`` slots."""
+    return 1 + STATUS_ACK.size + (slots + 7) // 8
+
+
+def device_limits_problem(slots: int, max_payload: int) -> str | None:
+    """Why a device with these INFO figures cannot work with this protocol, or None when it can."""
+    if not MIN_DEVICE_PAYLOAD <= max_payload <= MAX_PAYLOAD:
+        return (f"max_payload {max_payload}, but the protocol needs {MIN_DEVICE_PAYLOAD}..{MAX_PAYLOAD} "
+                "bytes (an upload chunk must fit one frame)")
+    if not 0 <= slots <= MAX_SLOTS:
+        return (f"{slots} slots, but a STATUS reply reports at most {MAX_SLOTS} in one frame "
+                f"({status_payload_size(slots)} bytes > {MAX_PAYLOAD})")
+    return None
+
 
 def slot_bitmap(slots: int, uploaded: set[int] | list[int]) -> bytes:
     bits = bytearray((slots + 7) // 8)

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.device import protocol as p
+from pipeline.errors import LumistageError
 
 log = logging.getLogger(__name__)
 
@@ -88,9 +89,11 @@ class VirtualLedController:
     def __init__(self, num_leds: int, slots: int = DEFAULT_SLOTS, firmware: str = FIRMWARE,
                  max_payload: int = p.MAX_PAYLOAD, seed: int = 0) -> None:
         if not 0 < num_leds <= 0xFFFF:
-            raise ValueError(f"the protocol addresses 1..65535 LEDs, not {num_leds}")
-        if not 0 < max_payload <= p.MAX_PAYLOAD:
-            raise ValueError(f"max_payload must be in 1..{p.MAX_PAYLOAD}")
+            raise LumistageError(f"virtual LED controller: the protocol addresses 1..65535 LEDs, "
+                                 f"not {num_leds}")
+        problem = p.device_limits_problem(slots, max_payload)
+        if problem:
+            raise LumistageError(f"virtual LED controller: {problem}")
         self.num_leds = num_leds
         self.slots = slots
         self.firmware = firmware.encode("ascii")[:255]

@@ -38,7 +38,8 @@ from pipeline.export.conventions import (
     major_axis,
     srgb_to_linear,
 )
-from pipeline.export.images import decode_png, encode_png, write_bytes_atomic
+from pipeline.export.images import decode_png, encode_png, write_bytes_atomic, write_file_set
+from pipeline.fileio import write_errors_named
 from pipeline.maps.svbrdf import SvbrdfMaps
 
 EXTENSIONS = ["KHR_materials_anisotropy", "KHR_materials_specular"]
@@ -184,19 +185,22 @@ def export_gltf(maps: SvbrdfMaps, path: str | Path, png_bits: int = 16) -> Path:
     suffix = path.suffix.lower()
     if suffix not in (".gltf", ".glb"):
         raise LumistageError(f"{path}: a glTF export must end in .gltf or .glb")
-    path.parent.mkdir(parents=True, exist_ok=True)
+    with write_errors_named(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
     name = path.stem
     doc, blob, pngs = build_gltf(maps, name, png_bits, embed_images=suffix == ".glb")
-    if suffix == ".glb":
+    if suffix == ".glb":  # one file, written atomically
         js = _pad4(json.dumps(doc, separators=(",", ":")).encode("utf-8"), b" ")
         body = (struct.pack("<II", len(js), _GLB_JSON) + js
                 + struct.pack("<II", len(blob), _GLB_BIN) + blob)
-        write_bytes_atomic(path, struct.pack("<III", _GLB_MAGIC, 2, 12 + len(body)) + body)
+        with write_errors_named(path):
+            write_bytes_atomic(path, struct.pack("<III", _GLB_MAGIC, 2, 12 + len(body)) + body)
         return path
-    for t, data in pngs.items():
-        write_bytes_atomic(path.with_name(f"{name}_{t}.png"), data)
-    write_bytes_atomic(path.with_name(f"{name}.bin"), blob)
-    write_bytes_atomic(path, (json.dumps(doc, indent=2) + "\n").encode("utf-8"))
+    # the set is written beside the old one, then moved in with the .gltf last
+    files = {f"{name}_{t}.png": data for t, data in pngs.items()}
+    files[f"{name}.bin"] = blob
+    files[path.name] = (json.dumps(doc, indent=2) + "\n").encode("utf-8")
+    write_file_set(path, files)
     return path
 
 

@@ -7,11 +7,14 @@ quantised to the nearest code value (round, not truncate).
 from __future__ import annotations
 
 import os
+import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.errors import LumistageError
+from pipeline.fileio import commit_files, fresh_staging, staging_path, temp_suffix, write_errors_named
 
 
 def quantise(values01: np.ndarray, bits: int) -> np.ndarray:
@@ -41,14 +44,20 @@ def encode_png(values01: np.ndarray, bits: int) -> bytes:
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write through a temporary file in the same folder, then rename."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    """Write through a temporary file in the same folder (named after this process, so a later
+    export can remove it if this one is killed), then rename."""
+    tmp = path.with_name(f".{path.name}{temp_suffix()}")
     try:
         with open(tmp, "wb") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.filename in (None, str(tmp)):  # a failed write or fsync names no file: name the one meant
+            exc.filename, exc.filename2 = str(path), None
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -78,3 +87,22 @@ def read_png(path: Path) -> np.ndarray:
     if not path.exists():
         raise LumistageError(f"{path}: texture not found")
     return decode_png(path.read_bytes(), str(path))
+
+
+def write_file_set(main: Path, files: dict[str, bytes | Callable[[Path], None]],
+                   obsolete: tuple[str, ...] = ()) -> None:
+    """Write ``files`` (bytes, or a function writing the path it is given) into a staging folder
+    beside ``main``, then move them in, ``main`` last (pipeline.fileio.commit_files)."""
+    staged = staging_path(main)
+    try:
+        with write_errors_named(main, {staged: main.parent}):
+            fresh_staging(main)
+            for fname, data in files.items():
+                if isinstance(data, bytes):
+                    write_bytes_atomic(staged / fname, data)
+                else:
+                    data(staged / fname)
+            commit_files(staged, main.parent, main.name, obsolete)
+    except BaseException:
+        shutil.rmtree(staged, ignore_errors=True)  # frees the space a full disk needs
+        raise

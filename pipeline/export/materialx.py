@@ -18,7 +18,10 @@ bottom-left, which is the sample's front-left corner).
 
 from __future__ import annotations
 
+import unicodedata
 import xml.etree.ElementTree as ET
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +35,9 @@ from pipeline.export.conventions import (
     mtlx_rotation,
     mtlx_roughness_anisotropy,
 )
-from pipeline.export.images import write_bytes_atomic
+from pipeline.export.images import write_file_set
 from pipeline.exr import read_exr, write_exr
+from pipeline.fileio import write_errors_named
 from pipeline.maps.svbrdf import SvbrdfMaps
 
 MTLX_VERSION = "1.39"
@@ -46,6 +50,7 @@ _IMAGE_INPUTS = {
     "specular_anisotropy": ("anisotropy", "float", None, "linear"),
     "specular_rotation": ("rotation", "float", None, "closest"),
 }
+OPTIONAL_TEXTURES = ("opacity",)  # written only for maps with unmeasured texels
 
 
 def mtlx_textures(maps: SvbrdfMaps) -> dict[str, np.ndarray]:
@@ -61,8 +66,15 @@ def mtlx_textures(maps: SvbrdfMaps) -> dict[str, np.ndarray]:
     return out
 
 
+def _safe_char(ch: str) -> str:
+    base = "".join(c for c in unicodedata.normalize("NFKD", ch) if not unicodedata.combining(c))
+    return base if base.isascii() and (base.isalnum() or base == "_") else "_"
+
+
 def _safe_name(text: str) -> str:
-    out = "".join(ch if ch.isalnum() or ch == "_" else "_" for ch in text)
+    """A valid MaterialX identifier (ASCII letters, digits and _, not starting with a digit)
+    that stays readable: accents are dropped (é -> e), any other character becomes _."""
+    out = "".join(_safe_char(ch) for ch in text)
     return out if out and not out[0].isdigit() else f"m_{out}"
 
 
@@ -104,28 +116,31 @@ def build_mtlx(name: str, files: dict[str, str]) -> ET.Element:
     for inp, (_, mtype, _cs, _f) in inputs.items():
         ET.SubElement(shader, "input", {"name": inp, "type": mtype, "nodename": f"{ident}_{inp}"})
     ET.SubElement(shader, "input", {"name": "normal", "type": "vector3", "nodename": f"{ident}_normalmap"})
-    mat = ET.SubElement(root, "surfacematerial", {"name": f"M_{ident}", "type": "material"})
+    # the name as given, for the material browsers that show a uiname
+    mat = ET.SubElement(root, "surfacematerial", {"name": f"M_{ident}", "type": "material", "uiname": name})
     ET.SubElement(mat, "input", {"name": "surfaceshader", "type": "surfaceshader",
                                  "nodename": f"SR_{ident}"})
     return root
 
 
 def export_mtlx(maps: SvbrdfMaps, path: str | Path) -> Path:
-    """Write ``path`` (.mtlx) and its EXR textures beside it; the document is written last."""
+    """Write ``path`` (.mtlx) and its EXR textures beside it; the document is moved in last."""
     path = Path(path)
     if path.suffix.lower() != ".mtlx":
         raise LumistageError(f"{path}: a MaterialX export must end in .mtlx")
     maps.validate()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    files = {}
-    for texture, arr in mtlx_textures(maps).items():
-        fname = f"{path.stem}_{texture}.exr"
-        write_exr(path.with_name(fname), arr)
-        files[texture] = fname
+    with write_errors_named(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+    textures = mtlx_textures(maps)
+    files = {texture: f"{path.stem}_{texture}.exr" for texture in textures}
+    writes: dict[str, bytes | Callable[[Path], None]] = {
+        files[texture]: partial(write_exr, image=arr) for texture, arr in textures.items()}
     root = build_mtlx(path.stem, files)
     ET.indent(root)
-    text = '<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
-    write_bytes_atomic(path, text.encode("utf-8"))
+    writes[path.name] = ('<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n").encode()
+    # an earlier export's texture this one does not have (the opacity of maps with holes)
+    obsolete = tuple(f"{path.stem}_{t}.exr" for t in OPTIONAL_TEXTURES if t not in files)
+    write_file_set(path, writes, obsolete)
     return path
 
 

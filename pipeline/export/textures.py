@@ -11,13 +11,17 @@ what each file means (format ``lumistage-texture-set`` version 1, docs/export.md
     roughness.exr|png     R = sqrt(αx), G = sqrt(αy): "perceptual" roughness, α = roughness²
     mask.exr|png          1 where a texel holds a measurement (only when the maps have a mask)
 
-PNGs hold linear data except the two colours (sRGB). The JSON is written last, so a folder
-with a textures.json is complete.
+PNGs hold linear data except the two colours (sRGB). The set is written into a new folder
+beside ``FOLDER`` (the JSON last) and swapped in whole, so a folder with a textures.json is
+complete and never mixes two exports; files of the folder that are not the set's (a user's
+notes) are carried over.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -27,11 +31,13 @@ from pipeline.errors import FileFormatError, LumistageError
 from pipeline.export.conventions import linear_to_srgb, srgb_to_linear
 from pipeline.export.images import read_png, write_bytes_atomic, write_png
 from pipeline.exr import read_exr, write_exr
+from pipeline.fileio import fresh_staging, replace_folder, staging_path, write_errors_named
 from pipeline.maps.svbrdf import SvbrdfMaps
 
 TEXTURE_SET_FORMAT = "lumistage-texture-set"
 TEXTURE_SET_VERSION = 1
 MANIFEST = "textures.json"
+SET_STEMS = ("base_color", "specular_color", "normal", "tangent", "alpha", "roughness", "mask")
 
 CONVENTIONS = {
     "orientation": "the sample seen from above: row 0 of every file is the back edge (max y), "
@@ -80,11 +86,43 @@ def _entries(specular_scale: float) -> dict[str, dict[str, Any]]:
     }
 
 
+def carried_over(name: str) -> bool:
+    """Whether an entry of a texture-set folder is not the set's (a new export keeps it)."""
+    p = Path(name)
+    return not (name.startswith(".") or name == MANIFEST
+                or (p.suffix in (".exr", ".png") and p.stem in SET_STEMS))
+
+
+def _check_folder(folder: Path) -> None:
+    """A folder to replace must be a texture set (or one whose export was interrupted)."""
+    if folder.is_dir() and not (folder / MANIFEST).exists():
+        foreign = sorted(n for n in os.listdir(folder) if carried_over(n))
+        if foreign:
+            raise LumistageError(f"{folder}: is not a texture set (it holds {foreign[0]!r} and no "
+                                 f"{MANIFEST}); give --out a new or empty folder")
+
+
 def export_texture_set(maps: SvbrdfMaps, folder: str | Path, png_bits: int = 16) -> Path:
-    """Write the texture set into ``folder`` (created); returns the manifest path."""
+    """Write the texture set as ``folder`` (a new folder swapped in for an old set); returns the
+    manifest path."""
     maps.validate()
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    if folder.exists() and not folder.is_dir():
+        raise LumistageError(f"{folder}: exists and is a file; a texture set is written into a folder")
+    _check_folder(folder)
+    staged = staging_path(folder)
+    try:
+        with write_errors_named(folder, {staged: folder}):
+            fresh_staging(folder)
+            _write_set(maps, staged, png_bits)
+            replace_folder(staged, folder, carried_over)
+    except BaseException:
+        shutil.rmtree(staged, ignore_errors=True)  # frees the space a full disk needs
+        raise
+    return folder / MANIFEST
+
+
+def _write_set(maps: SvbrdfMaps, folder: Path, png_bits: int) -> None:
     zeros = np.zeros_like(maps.alpha_x)
     alpha = np.stack([maps.alpha_x, maps.alpha_y, zeros], axis=-1)
     rough = np.sqrt(np.clip(alpha, 0.0, None))
@@ -111,9 +149,7 @@ def export_texture_set(maps: SvbrdfMaps, folder: str | Path, png_bits: int = 16)
     doc = {"format": TEXTURE_SET_FORMAT, "version": TEXTURE_SET_VERSION, "size": [w, h],
            "extent_mm": list(maps.extent_mm), "png_bits": png_bits, "conventions": CONVENTIONS,
            "maps": entries, "source": maps.metadata}
-    manifest = folder / MANIFEST
-    write_bytes_atomic(manifest, (json.dumps(doc, indent=2) + "\n").encode("utf-8"))
-    return manifest
+    write_bytes_atomic(folder / MANIFEST, (json.dumps(doc, indent=2) + "\n").encode("utf-8"))
 
 
 def _manifest(folder: Path) -> dict[str, Any]:

@@ -14,6 +14,7 @@ sidecar last), so a reader sees the old model or the new one.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import os
 import time
 from dataclasses import dataclass
@@ -25,14 +26,25 @@ import torch
 
 from pipeline.errors import FileFormatError, LumistageError
 from pipeline.fileio import atomic_write_bytes, atomic_write_json, load_json_object
-from pipeline.ldae.model import LdaeArchitecture, LdaeNet, quantize_uint8
-from pipeline.physics.rig import Rig
+from pipeline.ldae.model import (
+    LEAKY_SLOPE,
+    NUM_LAYERS,
+    LdaeArchitecture,
+    LdaeNet,
+    default_hidden_widths,
+    quantize_uint8,
+)
+from pipeline.physics.rig import MAX_LEDS, Rig, non_finite_field, short_repr
 from pipeline.resources import resource_path
 
 MODEL_FORMAT = "lumistage-ldae-model"
 MODEL_VERSION = 1
 SIDECAR = "model.json"
 WEIGHTS = "weights.safetensors"
+KINDS = ("ldae", "pca")
+MAX_WIDTH = 1 << 16  # a hidden layer wider than this is no decoder Lumistage trains
+# Checked before the network is allocated: 4 GiB of float32 weights, ~7x the paper's decoder.
+MAX_PARAMETERS = 1 << 30
 
 
 def sha256_file(path: Path) -> str:
@@ -145,43 +157,106 @@ def _field(doc: dict[str, Any], path: Path, name: str, kind: type | tuple[type, 
     return cur
 
 
-def read_sidecar(folder: Path) -> dict[str, Any]:
-    """The validated model.json of a model folder."""
-    path = folder / SIDECAR
-    doc = load_json_object(path, missing=f"{folder}: not a model folder (no {SIDECAR})")
-    if doc.get("format") != MODEL_FORMAT:
-        raise FileFormatError(path, "format", f"expected {MODEL_FORMAT!r}, got {doc.get('format')!r}")
-    version = _field(doc, path, "version", int)
-    if version > MODEL_VERSION:
-        raise FileFormatError(path, "version", f"version {version} is newer than this Lumistage "
-                              f"reads ({MODEL_VERSION}); update Lumistage")
-    _field(doc, path, "rig.name", str)
-    _field(doc, path, "rig.hash", str)
-    num_leds = _field(doc, path, "rig.num_leds", int)
+def _bounded_int(value: Any, path: Path, name: str, low: int, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise FileFormatError(path, name, f"expected an integer in {low:,}..{high:,}, "
+                              f"got {short_repr(value)}")
+    return value
+
+
+def decoder_parameters(num_leds: int, num_patterns: int, hidden_widths: list[int]) -> int:
+    """Weights of the decoder's fully connected layers (what allocating the network costs)."""
+    widths = [num_patterns, *(hidden_widths or default_hidden_widths(num_leds)), num_leds]
+    return sum(a * b for a, b in itertools.pairwise(widths))
+
+
+def _check_architecture(doc: dict[str, Any], path: Path) -> None:
+    """``rig.num_leds`` and ``architecture``: in range and small enough to allocate."""
+    num_leds = _bounded_int(_field(doc, path, "rig.num_leds", int), path, "rig.num_leds", 1, MAX_LEDS)
     arch = _field(doc, path, "architecture", dict)
-    for key in ("num_leds", "num_patterns"):
-        if not isinstance(arch.get(key), int) or arch[key] <= 0:
-            raise FileFormatError(path, f"architecture.{key}", "expected a positive integer")
+    _bounded_int(arch.get("num_leds"), path, "architecture.num_leds", 1, MAX_LEDS)
     if arch["num_leds"] != num_leds:
         raise FileFormatError(path, "architecture.num_leds", f"{arch['num_leds']} != rig.num_leds "
                               f"{num_leds}")
+    patterns = _bounded_int(arch.get("num_patterns"), path, "architecture.num_patterns", 1, num_leds)
     widths = arch.get("hidden_widths")
-    if not isinstance(widths, list) or not all(isinstance(w, int) and w > 0 for w in widths):
-        raise FileFormatError(path, "architecture.hidden_widths", "expected a list of positive integers")
+    if not isinstance(widths, list) or len(widths) not in (0, NUM_LAYERS - 1):
+        raise FileFormatError(path, "architecture.hidden_widths", f"expected a list of {NUM_LAYERS - 1} "
+                              "positive integers (or [] for the default)")
+    for i, width in enumerate(widths):
+        _bounded_int(width, path, f"architecture.hidden_widths[{i}]", 1, MAX_WIDTH)
+    slope = arch.get("leaky_slope", LEAKY_SLOPE)
+    if isinstance(slope, bool) or not isinstance(slope, int | float) or not 0 <= slope < 1:
+        raise FileFormatError(path, "architecture.leaky_slope",
+                              f"expected a number in [0, 1), got {short_repr(slope)}")
+    count = decoder_parameters(num_leds, patterns, widths)
+    if count > MAX_PARAMETERS:  # before LdaeNet allocates it
+        raise FileFormatError(path, "architecture.hidden_widths", f"make a decoder of {count:,} weights, "
+                              f"more than the {MAX_PARAMETERS:,} Lumistage loads")
+
+
+def _check_summary(doc: dict[str, Any], path: Path) -> None:
+    """The fields that repeat the architecture (``num_patterns``, ``widths``, ``mean_lumitexel``)."""
+    arch = doc["architecture"]
+    if "num_patterns" in doc and doc["num_patterns"] != arch["num_patterns"]:
+        raise FileFormatError(path, "num_patterns", f"{short_repr(doc['num_patterns'])} != "
+                              f"architecture.num_patterns {arch['num_patterns']}")
+    widths = [*(arch["hidden_widths"] or default_hidden_widths(arch["num_leds"])), arch["num_leds"]]
+    if "widths" in doc and doc["widths"] != widths:
+        raise FileFormatError(path, "widths", "do not match architecture.hidden_widths and num_leds")
+    mean = doc.get("mean_lumitexel", [0.0] * arch["num_leds"])
+    if (not isinstance(mean, list) or len(mean) != arch["num_leds"]
+            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in mean)):
+        raise FileFormatError(path, "mean_lumitexel", f"expected a list of {arch['num_leds']} numbers")
+
+
+def read_sidecar(folder: Path) -> dict[str, Any]:
+    """The validated model.json of a model folder: every field's type and range."""
+    path = folder / SIDECAR
+    doc = load_json_object(path, missing=f"{folder}: not a model folder (no {SIDECAR})")
+    if doc.get("format") != MODEL_FORMAT:
+        raise FileFormatError(path, "format", f"expected {MODEL_FORMAT!r}, "
+                              f"got {short_repr(doc.get('format'))}")
+    version = _bounded_int(_field(doc, path, "version", int), path, "version", 1, 1 << 31)
+    if version > MODEL_VERSION:
+        raise FileFormatError(path, "version", f"version {version} is newer than this Lumistage "
+                              f"reads ({MODEL_VERSION}); update Lumistage")
+    bad = non_finite_field(doc)
+    if bad is not None:  # json reads NaN; a NaN slope or metric must not load as if it were a number
+        raise FileFormatError(path, bad, "must be a finite number, not NaN or infinity")
+    if doc.get("kind", "ldae") not in KINDS:
+        raise FileFormatError(path, "kind", f"expected one of {', '.join(KINDS)}, "
+                              f"got {short_repr(doc['kind'])}")
+    _field(doc, path, "rig.name", str)
+    _field(doc, path, "rig.hash", str)
+    _check_architecture(doc, path)
+    _check_summary(doc, path)
     _field(doc, path, "weights.sha256", str)
-    _field(doc, path, "step", int)
+    if doc["weights"].get("storage", "float32") not in WEIGHT_STORAGES:
+        raise FileFormatError(path, "weights.storage", f"expected one of {', '.join(WEIGHT_STORAGES)}")
+    _bounded_int(_field(doc, path, "step", int), path, "step", 0, 1 << 62)
     _field(doc, path, "metrics", dict)
+    if not isinstance(doc.get("training", {}), dict):
+        raise FileFormatError(path, "training", "expected an object")
     return doc
 
 
 def architecture_from_sidecar(doc: dict[str, Any], path: Path) -> LdaeArchitecture:
+    """The architecture of a sidecar ``read_sidecar`` validated."""
     a = doc["architecture"]
     try:
         return LdaeArchitecture(num_leds=a["num_leds"], num_patterns=a["num_patterns"],
                                 hidden_widths=tuple(a["hidden_widths"]),
-                                leaky_slope=float(a.get("leaky_slope", 0.2)))
-    except ValueError as exc:
+                                leaky_slope=float(a.get("leaky_slope", LEAKY_SLOPE)))
+    except (TypeError, ValueError) as exc:
         raise FileFormatError(path / SIDECAR, "architecture", str(exc)) from None
+
+
+def _check_finite_weights(state: dict[str, torch.Tensor], path: Path) -> None:
+    """A diverged training saves NaN weights: refuse them rather than decode NaN lumitexels."""
+    for key, tensor in state.items():
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            raise FileFormatError(path, key, "holds NaN or infinite values")
 
 
 def _load_weights_checked(folder: Path, doc: dict[str, Any]
@@ -214,6 +289,7 @@ def load_net(folder: Path) -> tuple[LdaeNet, dict[str, Any]]:
     doc = read_sidecar(folder)
     doc, state = _load_weights_checked(folder, doc)
     arch = architecture_from_sidecar(doc, folder)
+    _check_finite_weights(state, folder / WEIGHTS)
     net = LdaeNet(arch)
     # float16 storage (decoder weights): computed in float32 like any other model
     state = {k: v.float() if v.dtype == torch.float16 else v for k, v in state.items()}

@@ -19,14 +19,40 @@ import torch
 from pipeline.physics.rig import Rig
 from pipeline.physics.synthesis import LumitexelStream
 
+# Up to this many LEDs the covariance is eigendecomposed exactly (float64); above it, a full
+# eigensolve of the c x c covariance (10,240^2 on the paper's rig: ~10^13 flops for the
+# covariance and as much again for eigh, about an hour on one core) is replaced by a
+# randomized subspace iteration for the k leading directions only.
+EXACT_EIGH_MAX_LEDS = 4096
+SUBSPACE_OVERSAMPLING = 16
+SUBSPACE_ITERATIONS = 12
+
 
 def principal_components(lumitexels: torch.Tensor, mean: torch.Tensor, k: int) -> torch.Tensor:
-    """The k leading principal directions (k, c) of lumitexels (N, c), float64 eigensolve."""
+    """The k leading principal directions (k, c) of lumitexels (N, c)."""
+    if lumitexels.shape[1] > EXACT_EIGH_MAX_LEDS:
+        return _leading_directions(lumitexels, mean, k)
     x = lumitexels.double() - mean.double()
     cov = x.t() @ x / max(1, x.shape[0] - 1)
     vals, vecs = torch.linalg.eigh(cov)
     order = torch.argsort(vals, descending=True)[:k]
     return vecs[:, order].t().float()
+
+
+def _leading_directions(lumitexels: torch.Tensor, mean: torch.Tensor, k: int) -> torch.Tensor:
+    """Randomized subspace iteration (Halko, Martinsson & Tropp 2011, Alg. 4.4) on the centred
+    data, k + oversampling directions, re-orthonormalised each pass; then the exact
+    eigenvectors of the covariance restricted to that subspace. Seeded, so repeatable."""
+    x = lumitexels.float() - mean.float()
+    gen = torch.Generator().manual_seed(0)
+    q = torch.linalg.qr(torch.randn(x.shape[1], k + SUBSPACE_OVERSAMPLING, generator=gen)).Q
+    for _ in range(SUBSPACE_ITERATIONS):
+        q = torch.linalg.qr(x.t() @ (x @ q)).Q  # (c, k+p): power iteration on the covariance
+    y = (x @ q).double()
+    small = y.t() @ y / max(1, x.shape[0] - 1)  # the covariance in the subspace, (k+p)^2
+    vals, vecs = torch.linalg.eigh(small)
+    order = torch.argsort(vals, descending=True)[:k]
+    return (q.double() @ vecs[:, order]).t().float()
 
 
 def physical_patterns(components: torch.Tensor) -> torch.Tensor:

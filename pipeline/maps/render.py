@@ -168,6 +168,14 @@ def shade_points(
     return rho_d * diffuse.unsqueeze(-1) + rho_s * specular.unsqueeze(-1)
 
 
+def check_render_memory(w: int, h: int, emitters: int, chunk_texels: int, where: str) -> None:
+    """Refuse a render of ``w`` x ``h`` texels beyond the memory budget (pipeline.memory_budget)."""
+    from pipeline.memory_budget import check_memory, render_estimate
+
+    check_memory(render_estimate(w * h, emitters, max(1, chunk_texels)), f"render of {w:,} x {h:,} texels "
+                 f"({where})", "render smaller maps: the image has a pixel per texel")
+
+
 def render_maps(
     maps: SvbrdfMaps,
     light: Light,
@@ -180,8 +188,9 @@ def render_maps(
     maps.validate()
     view = _vec3(view_position, "view position")
     pts = light.points()
-    flat = maps.flat()
     h, w = maps.shape
+    check_render_memory(w, h, pts.powers.size, chunk_texels, "maps")
+    flat = maps.flat()
     out = np.zeros((h * w, 3), dtype=np.float32)
     keep = np.arange(h * w) if maps.mask is None else np.flatnonzero(maps.mask.reshape(-1))
     view_t = torch.as_tensor(view, dtype=dtype, device=device)
@@ -229,6 +238,23 @@ def linear_to_srgb(x: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
 
 
+MAX_EXPOSURE_STOPS = 64.0  # 2**64 brightens anything that is not black; beyond, 2.0**x overflows
+
+
+def check_exposure(stops: float, what: str = "exposure") -> float:
+    """An exposure in stops: finite and within ±MAX_EXPOSURE_STOPS (NaN would make the image NaN)."""
+    try:
+        value = float(stops)
+    except (TypeError, ValueError):
+        raise LumistageError(f"{what} must be a number of stops, got {stops!r}") from None
+    if not abs(value) <= MAX_EXPOSURE_STOPS:
+        raise LumistageError(f"{what} must be a finite number of stops in [-{MAX_EXPOSURE_STOPS:g}, "
+                             f"{MAX_EXPOSURE_STOPS:g}], got {stops!r}")
+    return value
+
+
 def display_image(radiance: np.ndarray, exposure_stops: float = 0.0) -> np.ndarray:
     """uint8 sRGB preview: radiance x 2**exposure, clipped to [0, 1], sRGB encoded."""
-    return np.round(linear_to_srgb(radiance * 2.0**exposure_stops) * 255).astype(np.uint8)
+    scale = 2.0 ** check_exposure(exposure_stops)
+    # float64: a bright float32 texel times 2**64 would overflow (and warn) before the clip
+    return np.round(linear_to_srgb(np.asarray(radiance, np.float64) * scale) * 255).astype(np.uint8)

@@ -20,6 +20,8 @@ y = y1 - (r + 0.5) (y1 - y0) / H: the image is the sample seen from above, image
 from __future__ import annotations
 
 import json
+import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,11 +29,30 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import FileFormatError, LumistageError
-from pipeline.exr import read_exr, write_exr
+from pipeline.exr import read_exr, read_exr_attributes, write_exr
 from pipeline.fileio import atomic_write_text, read_json
+from pipeline.physics.rig import non_finite_field, short_repr
 
 MAPS_FORMAT = "lumistage-maps"
 MAPS_VERSION = 1
+
+# What validation accepts (docs/maps.md, "Validation").
+UNIT_TOLERANCE = 0.01  # a normal or tangent may be off unit length by this; load_maps rescales it
+PERPENDICULAR_TOLERANCE = 0.01  # |t·n| of the unit vectors; the BRDF frame re-orthogonalises the rest
+# Far above any physical albedo (ρd <= 1, ρs <= 1/F0 = 25), yet refusing the absurd values
+# that overflow float32 radiance when rendered.
+ALBEDO_MAX = 1e6
+# GGX α: at most 1 (fully rough); the floor, far below the fitter's 0.005, keeps the GGX
+# terms finite in float32 rendering (a zero α is a delta lobe no texel can hold).
+ALPHA_MIN = 1e-6
+EXTENT_MAX_MM = 1e6  # |x|, |y| of the extent: a kilometre is no sample
+MAX_SIDE = 32768  # texels per side: maps.json's size is checked against this before any read
+FLAGS_LIMIT = 2**32  # flags are uint32 bit sets
+# The file each field is stored in (load_maps names it in errors).
+FIELD_FILES = {"normal": "normal.exr", "tangent": "tangent.exr", "alpha_x": "alpha.exr",
+               "alpha_y": "alpha.exr", "rho_d": "rho_d.exr", "rho_s": "rho_s.exr",
+               "residual": "residual.exr", "flags": "flags.exr", "mask": "mask.exr",
+               "extent_mm": "maps.json", "metadata": "maps.json"}
 
 
 def texel_centres(shape: tuple[int, int], extent_mm: tuple[float, float, float, float]) -> np.ndarray:
@@ -78,16 +99,135 @@ class SvbrdfMaps:
             "rho_s": self.rho_s.reshape(-1, 3),
         }
 
-    def validate(self, where: str = "maps") -> None:
-        h, w = self.shape
-        expect = {"normal": (h, w, 3), "tangent": (h, w, 3), "alpha_x": (h, w),
-                  "alpha_y": (h, w), "rho_d": (h, w, 3), "rho_s": (h, w, 3)}
-        for name, shape in expect.items():
-            arr = getattr(self, name)
-            if arr.shape != shape:
-                raise FileFormatError(where, name, f"has shape {arr.shape}, expected {shape}")
-            if not np.all(np.isfinite(arr)):
-                raise FileFormatError(where, name, "contains NaN or infinite values")
+    def validate(self, where: str = "maps", files: Mapping[str, str] | None = None) -> None:
+        """Check every field's shape, dtype and range (docs/maps.md, "Validation").
+
+        Errors name ``where`` (or the field's file in ``files``, field -> path) and the field.
+        """
+        def at(name: str) -> str:
+            return (files or {}).get(name, where)
+
+        check_extent(self.extent_mm, at("extent_mm"))
+        if not isinstance(self.metadata, dict):
+            raise FileFormatError(at("metadata"), "metadata", "must be an object")
+        bad = non_finite_field(self.metadata, "metadata")
+        if bad is not None:  # metadata goes into exports' JSON, where NaN is invalid
+            raise FileFormatError(at("metadata"), bad, "must be a finite number, not NaN or infinity")
+        normal = np.asarray(self.normal)
+        if normal.ndim != 3 or normal.shape[-1] != 3 or 0 in normal.shape:
+            raise FileFormatError(at("normal"), "normal", f"has shape {normal.shape}, expected (H, W, 3)")
+        h, w = normal.shape[:2]
+        for name, shape in (("normal", (h, w, 3)), ("tangent", (h, w, 3)), ("alpha_x", (h, w)),
+                            ("alpha_y", (h, w)), ("rho_d", (h, w, 3)), ("rho_s", (h, w, 3))):
+            _check_real(getattr(self, name), shape, at(name), name)
+        _check_unit(self.normal, at("normal"), "normal")
+        _check_unit(self.tangent, at("tangent"), "tangent")
+        _check_perpendicular(self.tangent, self.normal, at("tangent"))
+        for name in ("alpha_x", "alpha_y"):
+            arr = np.asarray(getattr(self, name))
+            _refuse_texels(arr, ~((arr >= ALPHA_MIN) & (arr <= 1)), at(name), name,
+                           f"must be in [{ALPHA_MIN:g}, 1]")
+        for name in ("rho_d", "rho_s"):
+            arr = np.asarray(getattr(self, name))
+            _refuse_texels(arr, ~((arr >= 0) & (arr <= ALBEDO_MAX)), at(name), name,
+                           f"must be in [0, {ALBEDO_MAX:g}]")
+        self._validate_optional(at, (h, w))
+
+    def _validate_optional(self, at: Callable[[str], str], shape: tuple[int, int]) -> None:
+        if self.residual is not None:
+            residual = np.asarray(self.residual)
+            _check_real(residual, shape, at("residual"), "residual")
+            _refuse_texels(residual, ~(residual >= 0), at("residual"), "residual", "must be >= 0")
+        if self.flags is not None:
+            flags = np.asarray(self.flags)
+            if flags.dtype.kind not in "iu" or flags.shape != shape:
+                raise FileFormatError(at("flags"), "flags", f"must be integers of shape {shape}, got "
+                                      f"{flags.dtype} {flags.shape}")
+            _refuse_texels(flags, (flags < 0) | (flags >= FLAGS_LIMIT), at("flags"), "flags",
+                           "must be uint32 bit sets")
+        if self.mask is not None:
+            mask = np.asarray(self.mask)
+            if mask.dtype != np.bool_ or mask.shape != shape:
+                raise FileFormatError(at("mask"), "mask", f"must be booleans of shape {shape}, got "
+                                      f"{mask.dtype} {mask.shape}")
+
+
+def check_extent(extent: Any, where: str) -> tuple[float, float, float, float]:
+    """``extent_mm`` as four floats: finite, within EXTENT_MAX_MM, x0 < x1 and y0 < y1."""
+    ok = isinstance(extent, list | tuple) and len(extent) == 4
+    values = [_finite_float(v) for v in extent] if ok else []
+    if not ok or any(v is None or abs(v) > EXTENT_MAX_MM for v in values):
+        raise FileFormatError(where, "extent_mm", f"must be [x0, y0, x1, y1], four finite numbers of "
+                              f"magnitude at most {EXTENT_MAX_MM:g} mm, got {short_repr(extent)}")
+    x0, y0, x1, y1 = values  # type: ignore[misc]
+    if not (x0 < x1 and y0 < y1):
+        raise FileFormatError(where, "extent_mm", f"must have x0 < x1 and y0 < y1, got {list(values)}")
+    return x0, y0, x1, y1  # type: ignore[return-value]
+
+
+def _finite_float(value: Any) -> float | None:
+    """``value`` as a finite float, or None (NaN, infinity, a bool, a huge integer, not a number)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        return None
+    try:
+        x = float(value)
+    except OverflowError:
+        return None
+    return x if math.isfinite(x) else None
+
+
+def _check_real(arr: Any, shape: tuple[int, ...], where: str, name: str) -> None:
+    a = np.asarray(arr)
+    if a.shape != shape:
+        raise FileFormatError(where, name, f"has shape {a.shape}, expected {shape}")
+    if a.dtype.kind not in "fiu":
+        raise FileFormatError(where, name, f"must hold real numbers, got {a.dtype}")
+    _refuse_texels(a, ~np.isfinite(a), where, name, "must be finite (NaN or infinity found)")
+
+
+def _refuse_texels(arr: np.ndarray, bad: np.ndarray, where: str, name: str, problem: str) -> None:
+    """Raise naming how many texels are ``bad`` (per texel, or per channel) and the first one."""
+    bad = np.asarray(bad)
+    if not bad.any():
+        return
+    per_texel = bad.reshape(*bad.shape[:2], -1).any(axis=-1)
+    r, c = np.unravel_index(int(np.argmax(per_texel)), per_texel.shape)
+    value = np.asarray(arr)[r, c].reshape(-1)
+    shown = ", ".join(f"{v:.6g}" for v in value.tolist())
+    shown = f"[{shown}]" if value.size > 1 else shown
+    raise FileFormatError(where, name, f"{problem}: {int(per_texel.sum())} texel(s), the first at row {r}, "
+                          f"column {c} holds {shown}")
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # by components: a sum over a last axis of 3 is many times slower on big maps
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _vector_lengths(v: np.ndarray) -> np.ndarray:
+    return np.sqrt(_dot(v, v))
+
+
+def _check_unit(v: np.ndarray, where: str, name: str) -> None:
+    # Clipped first: a component beyond ±2 keeps the length >= 2 (refused) and its square
+    # cannot overflow float32.
+    length = _vector_lengths(np.clip(np.asarray(v), -2, 2))
+    _refuse_texels(v, ~(np.abs(length - 1) <= UNIT_TOLERANCE), where, name,
+                   f"must be unit vectors (length within {UNIT_TOLERANCE:g} of 1)")
+
+
+def _check_perpendicular(tangent: np.ndarray, normal: np.ndarray, where: str) -> None:
+    t, n = np.asarray(tangent), np.asarray(normal)  # both already unit within UNIT_TOLERANCE
+    cos = np.abs(_dot(t, n)) / (_vector_lengths(t) * _vector_lengths(n))
+    _refuse_texels(tangent, ~(cos <= PERPENDICULAR_TOLERANCE), where, "tangent",
+                   f"must be perpendicular to the normal (|cos| <= {PERPENDICULAR_TOLERANCE:g})")
+
+
+def _unit_length(v: np.ndarray) -> np.ndarray:
+    """``v`` (already validated) with texels off unit length by more than rounding scaled to 1."""
+    length = _vector_lengths(v)[..., None]
+    off = np.abs(length - 1) > 1e-6
+    return np.where(off, v / length, v).astype(v.dtype) if off.any() else v
 
 
 def _preview_srgb(linear: np.ndarray) -> np.ndarray:
@@ -155,41 +295,106 @@ def save_maps(maps: SvbrdfMaps, folder: str | Path, previews: bool = True) -> Pa
     return folder
 
 
+def _read_size(doc: dict[str, Any], path: Path) -> tuple[int, int]:
+    """maps.json's ``size`` [W, H] as (H, W), checked before any image is read."""
+    size = doc.get("size")
+    ok = (isinstance(size, list) and len(size) == 2
+          and all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= MAX_SIDE for v in size))
+    if not ok:
+        raise FileFormatError(path, "size", f"must be [W, H], two integers in 1..{MAX_SIDE}, "
+                              f"got {short_repr(size)}")
+    return size[1], size[0]
+
+
+def _listed_files(doc: dict[str, Any], path: Path) -> set[str] | None:
+    """maps.json's ``files`` (the EXRs save_maps wrote), or None for a folder without the list."""
+    if "files" not in doc:
+        return None
+    files = doc["files"]
+    if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
+        raise FileFormatError(path, "files", "must be a list of file names")
+    return set(files)
+
+
+def _read_map(folder: Path, name: str, shape: tuple[int, ...], listed: set[str] | None,
+              required: bool = True) -> np.ndarray | None:
+    """One EXR whose size and channels match ``shape`` (the header is checked before the pixels)."""
+    p = folder / f"{name}.exr"
+    # An optional map that maps.json does not list is a leftover of an earlier save: ignored.
+    if not required and listed is not None and p.name not in listed:
+        return None
+    if not p.exists():
+        if required or listed is not None:
+            raise LumistageError(f"{p}: map missing from the maps folder")
+        return None
+    window = read_exr_attributes(p).get("dataWindow")
+    try:
+        (x0, y0), (x1, y1) = window  # type: ignore[misc]
+        width, height = int(x1) - int(x0) + 1, int(y1) - int(y0) + 1
+    except (TypeError, ValueError):
+        raise FileFormatError(p, "dataWindow", "is missing or malformed") from None
+    if (height, width) != shape[:2]:
+        raise FileFormatError(p, "size", f"is {width} x {height} texels, maps.json size says "
+                              f"{shape[1]} x {shape[0]}")
+    arr = read_exr(p)
+    got = arr.shape[2] if arr.ndim == 3 else 1
+    want = shape[2] if len(shape) == 3 else 1
+    if got != want and not (name == "alpha" and got == 2):
+        raise FileFormatError(p, "channels", f"has {got} channel(s), expected {want}")
+    return arr
+
+
+def _flags_from_exr(values: np.ndarray, path: Path) -> np.ndarray:
+    ok = np.isfinite(values) & (values >= 0) & (values < FLAGS_LIMIT) & (values == np.round(values))
+    _refuse_texels(values, ~ok, str(path), "flags", "must be integers in 0..2^32-1")
+    return values.astype(np.uint32)
+
+
+def _mask_from_exr(values: np.ndarray, path: Path) -> np.ndarray:
+    _refuse_texels(values, ~((values == 0) | (values == 1)), str(path), "mask", "must be 0 or 1")
+    return values > 0.5
+
+
 def load_maps(folder: str | Path) -> SvbrdfMaps:
-    """Read a maps folder written by ``save_maps``; a bad folder names the file and field."""
+    """Read a maps folder written by ``save_maps``; a bad folder names the file and field.
+
+    Every field is validated (``SvbrdfMaps.validate``); normals and tangents within
+    UNIT_TOLERANCE of unit length are rescaled to unit length.
+    """
     folder = Path(folder)
     meta_path = folder / "maps.json"
     doc = read_json(meta_path, MAPS_FORMAT, MAPS_VERSION,
                     missing=f"{folder}: not a Lumistage maps folder (no maps.json)")
-    extent = doc.get("extent_mm")
-    if not (isinstance(extent, list) and len(extent) == 4):
-        raise FileFormatError(meta_path, "extent_mm", "must be [x0, y0, x1, y1]")
+    h, w = _read_size(doc, meta_path)
+    extent = check_extent(doc.get("extent_mm"), str(meta_path))
+    bad = non_finite_field(doc)
+    if bad is not None:
+        raise FileFormatError(meta_path, bad, "must be a finite number, not NaN or infinity")
+    listed = _listed_files(doc, meta_path)
 
-    def img(name: str, required: bool = True) -> np.ndarray | None:
-        p = folder / f"{name}.exr"
-        if not p.exists():
-            if required:
-                raise LumistageError(f"{p}: map missing from the maps folder")
-            return None
-        return read_exr(p)
+    def img(name: str, channels: int = 0, required: bool = True) -> np.ndarray | None:
+        shape = (h, w, channels) if channels else (h, w)
+        return _read_map(folder, name, shape, listed, required)
 
-    alpha = img("alpha")
+    alpha = img("alpha", 3)
     assert alpha is not None
-    residual = img("residual", False)
-    flags = img("flags", False)
-    mask = img("mask", False)
+    residual = img("residual", required=False)
+    flags = img("flags", required=False)
+    mask = img("mask", required=False)
     maps = SvbrdfMaps(
-        normal=img("normal"),  # type: ignore[arg-type]
-        tangent=img("tangent"),  # type: ignore[arg-type]
+        normal=img("normal", 3),  # type: ignore[arg-type]
+        tangent=img("tangent", 3),  # type: ignore[arg-type]
         alpha_x=alpha[..., 0],
         alpha_y=alpha[..., 1],
-        rho_d=img("rho_d"),  # type: ignore[arg-type]
-        rho_s=img("rho_s"),  # type: ignore[arg-type]
-        extent_mm=tuple(float(v) for v in extent),  # type: ignore[arg-type]
+        rho_d=img("rho_d", 3),  # type: ignore[arg-type]
+        rho_s=img("rho_s", 3),  # type: ignore[arg-type]
+        extent_mm=extent,
         residual=residual,
-        flags=None if flags is None else flags.astype(np.uint32),
-        mask=None if mask is None else mask > 0.5,
+        flags=None if flags is None else _flags_from_exr(flags, folder / "flags.exr"),
+        mask=None if mask is None else _mask_from_exr(mask, folder / "mask.exr"),
         metadata=doc.get("metadata", {}),
     )
-    maps.validate(str(folder))
+    maps.validate(str(folder), {k: str(folder / f) for k, f in FIELD_FILES.items()})
+    maps.normal = _unit_length(maps.normal)
+    maps.tangent = _unit_length(maps.tangent)
     return maps

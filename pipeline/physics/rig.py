@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,36 @@ from pipeline.resources import resource_path
 RIG_FORMAT = "lumistage-rig"
 RIG_VERSION = 1
 BUILTIN_RIGS = ("kang2018", "kang2018-gt", "mini")
+MAX_LEDS = 65_535  # the LED protocol addresses LEDs with 16-bit indices (docs/protocol.md)
+MAX_IMAGE_SIDE = 65_536  # px; refuses absurd camera sizes before any image is allocated
+# Every number of a rig file is at most this in magnitude (mm, power, pixels): far beyond
+# any lightstage, yet small enough that LED positions and lumitexels stay finite.
+MAX_MAGNITUDE = 1e12
+
+
+def non_finite_field(doc: Any, where: str = "") -> str | None:
+    """The field path (``a.b[2]``) of a NaN or infinite number in a parsed JSON document, or
+    None. Python's json reads ``NaN`` and ``Infinity`` without complaint."""
+    stack = [(where, doc)]
+    while stack:  # iterative: a deeply nested file must not overflow the call stack
+        path, value = stack.pop()
+        if isinstance(value, float | np.floating) and not math.isfinite(value):
+            return path or "(document)"
+        if isinstance(value, dict):
+            stack.extend((f"{path}.{k}".lstrip("."), v) for k, v in reversed(value.items()))
+        elif isinstance(value, list | tuple):
+            stack.extend((f"{path}[{i}]", v) for i, v in reversed(list(enumerate(value))))
+    return None
+
+
+def short_repr(value: Any) -> str:
+    """``repr`` cut to one short line for an error message: a damaged file may hold a huge
+    number or list."""
+    try:
+        text = repr(value)
+    except ValueError:  # an integer beyond Python's digit limit for str()
+        return "a huge integer"
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 @dataclass(frozen=True)
@@ -259,15 +290,22 @@ class _Reader:
         return obj[key]
 
     def number(self, value: Any, where: str, positive: bool = False) -> float:
-        if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
-            raise self.fail(where, f"must be a finite number, got {value!r}")
-        if positive and value <= 0:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.fail(where, f"must be a finite number, got {short_repr(value)}")
+        # float() of a huge JSON integer overflows; abs() of NaN compares False: both refused
+        x = float(value) if abs(value) <= MAX_MAGNITUDE else math.inf
+        if not abs(x) <= MAX_MAGNITUDE:
+            raise self.fail(where, f"must be a finite number of magnitude at most {MAX_MAGNITUDE:g}, "
+                            f"got {short_repr(value)}")
+        if positive and x <= 0:
             raise self.fail(where, f"must be positive, got {value!r}")
-        return float(value)
+        return x
 
-    def integer(self, value: Any, where: str) -> int:
+    def integer(self, value: Any, where: str, maximum: int | None = None) -> int:
         if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-            raise self.fail(where, f"must be a positive integer, got {value!r}")
+            raise self.fail(where, f"must be a positive integer, got {short_repr(value)}")
+        if maximum is not None and value > maximum:
+            raise self.fail(where, f"must be at most {maximum:,}, got {short_repr(value)}")
         return value
 
     def vector(self, value: Any, n: int, where: str, unit: bool = False) -> np.ndarray:
@@ -319,6 +357,10 @@ def _read_board(r: _Reader, raw: Any, i: int, names: set[str]) -> Board:
     names.add(name)
     columns = r.integer(r.get(raw, "columns", w), f"{w}.columns")
     rows = r.integer(r.get(raw, "rows", w), f"{w}.rows")
+    if rows * columns > MAX_LEDS:  # checked before the power and position arrays are allocated
+        count = rows * columns
+        shown = f"{count:,}" if count < 10**18 else "far more than 65,535"
+        raise r.fail(w, f"has {shown} LEDs; the LED protocol addresses at most {MAX_LEDS:,}")
     col_axis = r.vector(r.get(raw, "column_axis", w), 3, f"{w}.column_axis", unit=True)
     row_axis = r.vector(r.get(raw, "row_axis", w), 3, f"{w}.row_axis", unit=True)
     normal = r.vector(r.get(raw, "normal", w), 3, f"{w}.normal", unit=True)
@@ -331,6 +373,8 @@ def _read_board(r: _Reader, raw: Any, i: int, names: set[str]) -> Board:
     if min(pitch) <= 0:
         raise r.fail(f"{w}.pitch", "must be positive")
     led_size = tuple(float(x) for x in r.vector(raw.get("led_size", [1.4, 1.4]), 2, f"{w}.led_size"))
+    if min(led_size) <= 0:
+        raise r.fail(f"{w}.led_size", "must be positive")
     power_raw = r.get(raw, "power", w)
     if isinstance(power_raw, list):
         if len(power_raw) != rows * columns:
@@ -363,6 +407,21 @@ def _read_board(r: _Reader, raw: Any, i: int, names: set[str]) -> Board:
     )
 
 
+def _read_boards(r: _Reader, boards_raw: Any) -> tuple[Board, ...]:
+    if not isinstance(boards_raw, list) or not boards_raw:
+        raise r.fail("boards", "must be a non-empty list")
+    names: set[str] = set()
+    boards: list[Board] = []
+    total = 0
+    for i, raw in enumerate(boards_raw):
+        boards.append(_read_board(r, raw, i, names))
+        total += boards[-1].num_leds
+        if total > MAX_LEDS:
+            raise r.fail("boards", f"boards[0..{i}] hold {total:,} LEDs; the LED protocol addresses at "
+                         f"most {MAX_LEDS:,}")
+    return tuple(boards)
+
+
 def rig_from_dict(raw: Any, path: str = "<rig>") -> Rig:
     """Validate a parsed rig document and build the typed model."""
     r = _Reader(path)
@@ -371,21 +430,22 @@ def rig_from_dict(raw: Any, path: str = "<rig>") -> Rig:
     if raw.get("format") != RIG_FORMAT:
         raise r.fail("format", f"must be {RIG_FORMAT!r}, got {raw.get('format')!r}")
     version = r.get(raw, "version", "")
-    if version != RIG_VERSION:
-        raise r.fail("version", f"version {version!r} is not supported (this build reads 1)")
+    if isinstance(version, bool) or version != RIG_VERSION:
+        raise r.fail("version", f"version {short_repr(version)} is not supported (this build reads 1)")
+    bad = non_finite_field(raw)
+    if bad is not None:  # anywhere, even an unknown field: the rig hash covers it
+        raise r.fail(bad, "must be a finite number, not NaN or infinity")
     name = r.get(raw, "name", "")
     if not isinstance(name, str) or not name:
         raise r.fail("name", "must be a non-empty string")
-    boards_raw = r.get(raw, "boards", "")
-    if not isinstance(boards_raw, list) or not boards_raw:
-        raise r.fail("boards", "must be a non-empty list")
-    names: set[str] = set()
-    boards = tuple(_read_board(r, b, i, names) for i, b in enumerate(boards_raw))
+    boards = _read_boards(r, r.get(raw, "boards", ""))
     cam_raw = r.get(raw, "camera", "")
     intr_raw = r.get(cam_raw, "intrinsics", "camera")
     intr = Intrinsics(
-        width=r.integer(r.get(intr_raw, "width", "camera.intrinsics"), "camera.intrinsics.width"),
-        height=r.integer(r.get(intr_raw, "height", "camera.intrinsics"), "camera.intrinsics.height"),
+        width=r.integer(r.get(intr_raw, "width", "camera.intrinsics"), "camera.intrinsics.width",
+                        MAX_IMAGE_SIDE),
+        height=r.integer(r.get(intr_raw, "height", "camera.intrinsics"), "camera.intrinsics.height",
+                         MAX_IMAGE_SIDE),
         **{
             k: r.number(r.get(intr_raw, k, "camera.intrinsics"), f"camera.intrinsics.{k}", k[0] == "f")
             for k in ("fx", "fy", "cx", "cy")
@@ -399,6 +459,8 @@ def rig_from_dict(raw: Any, path: str = "<rig>") -> Rig:
     )
     if camera.position[2] <= 0:
         raise r.fail("camera.position", "must be above the sample plane (z > 0)")
+    if np.linalg.norm(camera.look_at - camera.position) < 1e-9:
+        raise r.fail("camera.look_at", "must differ from camera.position")
     if np.linalg.norm(np.cross(camera.look_at - camera.position, camera.up)) < 1e-9:
         raise r.fail("camera.up", "must not be parallel to the viewing direction")
     region_raw = r.get(raw, "sample_region", "")
@@ -407,6 +469,8 @@ def rig_from_dict(raw: Any, path: str = "<rig>") -> Rig:
         raise r.fail("sample_region.size", "must be positive")
     center = r.vector(region_raw.get("center", [0, 0]), 2, "sample_region.center")
     box = r.vector(r.get(raw, "box_size", ""), 3, "box_size")
+    if min(box) <= 0:
+        raise r.fail("box_size", "must be positive")
     for i, board in enumerate(boards):
         if np.any(board.positions()[:, 2] <= 0):
             raise r.fail(f"boards[{i}]", "has LEDs at or below the sample plane")

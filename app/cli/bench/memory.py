@@ -15,6 +15,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--size", type=int, default=512, help="image width and height (default 512)")
     p.add_argument("--chunks", type=int, default=2, help="chunks to reconstruct (default 2)")
     p.add_argument("--chunk", type=int, default=2048, help="pixels per chunk (default 2048)")
+    p.add_argument("--widths", default=None,
+                   help="decoder widths: a preset (paper, wide, compact, tiny) or 10 widths (default: the "
+                   "rig's default decoder)")
     p.add_argument("--out", default=None, help="work folder (default: a temporary one, removed)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's)")
     p.add_argument("--device-torch", dest="torch_device", default="cpu", help="cpu, cuda, auto")
@@ -36,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="lumistage-mem-") as tmp:
         folder = Path(args.out) if args.out else Path(tmp)
         r = measure(folder, args.rig, args.patterns, args.size, args.chunks, args.chunk,
-                    torch_device(args.torch_device), log=lambda s: print(s, flush=True))
+                    torch_device(args.torch_device), log=lambda s: print(s, flush=True), widths=args.widths)
     if args.json:
         print_json(r)
     else:

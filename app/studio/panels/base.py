@@ -21,21 +21,37 @@ def format_eta(seconds: float) -> str:
 
 
 class ProgressWithEta(QProgressBar):
-    """A progress bar whose text says done/total, and the time left from the rate so far."""
+    """A progress bar whose text says done/total, and the time left from the rate so far.
+
+    The text is shown as written: ``text()`` is overridden instead of going through Qt's format,
+    whose %p, %v and %m placeholders would rewrite a message and which never unescapes "%%".
+    """
 
     def __init__(self, parent: QWidget | None = None) -> None:
         super().__init__(parent)
         self.setRange(0, 1)
         self.setValue(0)
         self.setTextVisible(True)
-        self.setFormat("idle")
         self._t0 = 0.0
+        self._text = ""
+        self.end("idle")
+
+    def text(self) -> str:  # what the style paints
+        return self._text
+
+    def message(self) -> str:
+        return self._text
+
+    def _show(self, text: str) -> None:
+        self._text = text
+        self.setFormat(text)  # a changed format repaints the bar; text() above is what it shows
+        self.update()
 
     def begin(self, total: int = 1, what: str = "") -> None:
         self._t0 = time.monotonic()
         self.setRange(0, max(1, total))
         self.setValue(0)
-        self.setFormat(f"{what} starting…" if what else "starting…")
+        self._show(f"{what} starting…" if what else "starting…")
 
     def report(self, done: int, total: int, message: str = "") -> str:
         self.setRange(0, max(1, total))
@@ -48,11 +64,11 @@ class ProgressWithEta(QProgressBar):
             text += f" — took {format_eta(elapsed)}"
         if message:
             text += f" — {message}"
-        self.setFormat(text.replace("%", "%%"))
+        self._show(text)
         return text
 
     def end(self, text: str) -> None:
-        self.setFormat(text.replace("%", "%%"))
+        self._show(text)
 
 
 class Panel(QWidget):

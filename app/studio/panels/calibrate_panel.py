@@ -12,6 +12,7 @@ import datetime as dt
 import logging
 from pathlib import Path
 
+from PySide6.QtCore import QTimer
 from PySide6.QtWidgets import (
     QFileDialog,
     QGridLayout,
@@ -36,10 +37,17 @@ KINDS = (
 )
 
 
-def age_text(when: dt.datetime | None) -> str:
+AGE_REFRESH_MS = 30_000  # ages are in minutes and hours: a refresh every half minute keeps them true
+
+
+def now_utc() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+def age_text(when: dt.datetime | None, now: dt.datetime | None = None) -> str:
     if when is None:
         return "never"
-    seconds = (dt.datetime.now(dt.UTC) - when).total_seconds()
+    seconds = ((now or now_utc()) - when).total_seconds()
     if seconds < 120:
         return "just now"
     if seconds < 7200:
@@ -92,7 +100,70 @@ class CalibratePanel(Panel):
         self.body.addWidget(self.progress)
         self.body.addWidget(self.details, 1)
         self.load_button.clicked.connect(self._browse)
+        self._stamps: dict[str, dt.datetime | None] = {}  # each result's time, for its age
+        self.age_timer = QTimer(self)
+        self.age_timer.setInterval(AGE_REFRESH_MS)
+        self.age_timer.timeout.connect(self.refresh_ages)
+        self.age_timer.start()
+        self.state.rig_changed.connect(self._rig_changed)
+        self.state.device_changed.connect(lambda _c: self._mark_calibration())
         self._check_available()
+
+    def _rig_changed(self, rig) -> None:
+        """Drop a calibration of another rig; reload the one at this rig's default place (work of
+        an earlier run of the studio is not forgotten)."""
+        if self.calibration is not None and not self._fits(self.calibration, rig):
+            self._forget()
+        if self.calibration is None and has_part("pipeline.calibration.model"):
+            default = self.calibration_file()
+            if default.exists():
+                log.info("reloading the calibration %s", default)
+                self.load(default)
+        self._mark_calibration()
+
+    @staticmethod
+    def _fits(cal, rig) -> bool:
+        try:
+            cal.check_rig(rig, "calibration")
+        except Exception:  # a mismatch is reported when the user loads it, not when the rig changes
+            return False
+        return True
+
+    def _forget(self) -> None:
+        self.calibration = None
+        self._stamps = {}
+        self.state.set_calibration(None)
+        self.path_label.setText("no calibration loaded")
+        self.details.clear()
+        for _run, result, age in self.rows.values():
+            result.setText("—")
+            age.setText("never")
+
+    def optional(self) -> bool:
+        """Calibration is optional on the virtual rig (the rig file's nominal values are used)."""
+        if self.state.client is not None:
+            return self.state.virtual is not None
+        return self.ctx.settings.get("device_url") == "virtual"
+
+    def _mark_calibration(self, force: bool = False) -> None:
+        """Done when all four are calibrated, or when any is on the virtual rig; not started when
+        none is; otherwise (a real rig, some missing) it needs attention. A running calibration
+        keeps its mark unless ``force`` (its result has just been loaded)."""
+        if not force and self.state.step_state(Step.CALIBRATE) == StepState.RUNNING:
+            return
+        cal, optional = self.calibration, self.optional()
+        done = [] if cal is None else self._done_parts(cal)
+        if not done:
+            self.mark(StepState.NOT_STARTED, "optional on the virtual rig" if optional else "")
+            return
+        note = "all four calibrated" if len(done) == 4 else f"{', '.join(done)} calibrated"
+        self.mark(StepState.DONE if len(done) == 4 or optional else StepState.ATTENTION, note)
+
+    @staticmethod
+    def _done_parts(cal) -> list[str]:
+        parts = {"camera": cal.camera is not None, "colour": bool(cal.color_info),
+                 "albedo": bool(cal.albedo_info), "LEDs": cal.led_power is not None}
+        return [k for k, v in parts.items() if v]
 
     def _check_available(self) -> None:
         if not has_part("pipeline.calibration.model"):
@@ -131,22 +202,17 @@ class CalibratePanel(Panel):
         self.path_label.setText(str(path))
         self.show_results(cal)
         self.details.setPlainText(Path(path).read_text(encoding="utf-8")[:20000])
-        parts = {"camera": cal.camera is not None, "colour": bool(cal.color_info),
-                 "albedo": bool(cal.albedo_info), "LEDs": cal.led_power is not None}
-        done = [k for k, v in parts.items() if v]
-        note = ("all four calibrated" if len(done) == len(parts) else
-                f"{', '.join(done)} calibrated" if done else "nothing calibrated yet")
-        self.mark(StepState.DONE if len(done) == len(parts) else StepState.ATTENTION, note)
+        self._mark_calibration(force=True)
 
     def show_results(self, cal) -> None:
         """One line per calibration: its result and its age."""
         when = parse_utc(getattr(cal, "updated_utc", ""))
 
         def row(kind: str, text: str, info: dict, done: bool) -> None:
-            _run, result, age = self.rows[kind]
+            _run, result, _age = self.rows[kind]
             result.setText(text if done else "not calibrated (nominal values)")
             stamp = parse_utc(str(info.get("updated_utc", ""))) if info else None
-            age.setText(age_text(stamp or when) if done else "never")
+            self._stamps[kind] = (stamp or when) if done else None
 
         rms = cal.camera_info.get("rms_px")
         row("camera", f"reprojection error {rms:.3f} px over {cal.camera_info.get('views', '?')} views"
@@ -162,6 +228,13 @@ class CalibratePanel(Panel):
                 f"{p.size} LEDs", cal.led_info, True)
         else:
             row("leds", "", {}, False)
+        self.refresh_ages()
+
+    def refresh_ages(self) -> None:
+        """Each result's age from its time (on a timer: "just now" does not stay true)."""
+        now = now_utc()
+        for kind, (_run, _result, age) in self.rows.items():
+            age.setText(age_text(self._stamps.get(kind), now))
 
     @staticmethod
     def _colour_swatches(matrix) -> str:
@@ -221,12 +294,21 @@ class CalibratePanel(Panel):
             patterns = st.model.patterns_uint8() if st.model is not None else _flat_patterns(st.rig)
             args = (jobs.target_session_job, kind, st.rig, st.client, st.virtual, patterns, cal_path,
                     session_folder)
+        # Photographing a colour or albedo target uploads its patterns: the slots change.
+        uploads = kind in ("color", "albedo") and session_folder is None
+        if uploads:
+            st.set_device_patterns(None)
         for run, _r, _a in self.rows.values():
             run.setEnabled(False)
         self.progress.begin(1, kind)
         self.mark(StepState.RUNNING, f"calibrating {kind}")
-        self.ctx.run(f"calibrate {kind}", *args, on_yield=self._progress,
-                     on_return=lambda cal: self._calibrated(kind, cal_path),
+
+        def calibrated(_cal) -> None:
+            if uploads and st.client is not None and len(patterns) <= st.client.device_info.slots:
+                st.set_device_patterns(patterns)
+            self._calibrated(kind, cal_path)
+
+        self.ctx.run(f"calibrate {kind}", *args, on_yield=self._progress, on_return=calibrated,
                      on_error=lambda _e: self.mark(StepState.ATTENTION, f"{kind} calibration failed"),
                      on_cancel=lambda: self.mark(StepState.ATTENTION, f"{kind} calibration cancelled"),
                      on_finish=self._finished, context=f"{kind.capitalize()} calibration")

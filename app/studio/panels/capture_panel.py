@@ -8,7 +8,7 @@ where it stopped (images already on disk are verified, not retaken).
 from __future__ import annotations
 
 import logging
-import time
+import re
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +18,7 @@ from PySide6.QtWidgets import (
     QDoubleSpinBox,
     QFileDialog,
     QFormLayout,
+    QFrame,
     QGroupBox,
     QHBoxLayout,
     QLabel,
@@ -39,6 +40,45 @@ from widgets.image_stack_view import ImageStackView
 log = logging.getLogger("lumistage.studio.capture")
 
 SAMPLES = ("glossy-checker", "brushed-metal", "leather", "woven-fabric")
+NUMBERED = re.compile(r"^(.*)-(\d{3,})$")  # session-001, self-test-002
+
+
+def holds_session(folder: Path) -> bool:
+    return (folder / "manifest.json").exists()
+
+
+def next_free_name(root: Path, name: str) -> str:
+    """The first name after ``name`` (``session-001`` → ``session-002``, ``take`` → ``take-002``)
+    whose folder under ``root`` holds no session."""
+    m = NUMBERED.match(name)
+    base, k, width = (m.group(1), int(m.group(2)), len(m.group(2))) if m else (name, 1, 3)
+    while True:
+        k += 1
+        candidate = f"{base}-{k:0{width}d}"
+        if not holds_session(root / candidate):
+            return candidate
+
+
+def first_free_name(root: Path, base: str = "session") -> str:
+    """``session-001``, or the first number after it that is free under ``root``."""
+    first = f"{base}-001"
+    return first if not holds_session(root / first) else next_free_name(root, first)
+
+
+def session_sample(session) -> str:
+    """What a session photographed, for people: the virtual camera's sample, else the camera."""
+    camera = session.manifest.get("camera") or {}
+    if camera.get("kind") == "virtual":
+        return f"sample {camera.get('sample') or '?'}"
+    return f"camera {camera.get('kind', '?')}"
+
+
+def session_camera_spec(session) -> str | None:
+    """The camera combo's value that photographed ``session`` (None: not one we can tell)."""
+    camera = session.manifest.get("camera") or {}
+    if camera.get("kind") == "virtual" and camera.get("sample") in SAMPLES:
+        return f"virtual:{camera['sample']}"
+    return None
 
 
 def make_camera(_token, spec: str, rig, virtual, binning: int, seed: int = 0):
@@ -96,6 +136,13 @@ class SessionReady:
         self.session = session
 
 
+class PatternsOnDevice:
+    """A report of a capture job: ``run_capture`` has uploaded and verified these patterns."""
+
+    def __init__(self, patterns: np.ndarray) -> None:
+        self.patterns = patterns
+
+
 def create_session(folder: Path, rig, model, camera, calibration):
     """``Session.create`` for a patterns capture with the model's 8-bit patterns; the virtual
     camera's sample becomes the session's ground truth."""
@@ -117,7 +164,16 @@ def capture_job(token, session, camera, client, bracket, create: tuple | None = 
         session = create_session(folder, rig, model, camera, calibration)
         log.info("session %s created (%d patterns)", folder, model.num_patterns)
     yield SessionReady(session)
-    yield from run_capture(session, camera, client, bracket=bracket, token=_TokenBridge(token))
+    events = run_capture(session, camera, client, bracket=bracket, token=_TokenBridge(token))
+    try:
+        uploading = False
+        for event in events:
+            if uploading and event.stage != "upload":  # the upload before this report worked
+                yield PatternsOnDevice(session.patterns())  # read here: a large rig's JSON is slow
+            uploading = event.stage == "upload"
+            yield event
+    finally:
+        events.close()  # a cancel closes this job at its yield: run_capture's cleanup runs too
     return session.folder
 
 
@@ -135,12 +191,14 @@ class CapturePanel(Panel):
         self.camera_key = None
         self.worker = None
         self.session = None
+        self._asked: tuple | None = None  # (folder, session, new name) while the ask box is shown
         self._stacked: set[int] = set()  # pattern indices listed in the photograph stack
         self.root_edit = QLineEdit(s.get("sessions_root"))
         self.root_edit.setToolTip("Folder that holds your sessions")
         self.root_button = QPushButton("…")
-        self.name_edit = QLineEdit(self._default_name())
-        self.name_edit.setToolTip("The session's folder name")
+        self.name_edit = QLineEdit(first_free_name(Path(s.get("sessions_root")).expanduser()))
+        self.name_edit.setToolTip("The folder name of the next capture's session; it moves on by itself "
+                                  "(session-002, …) once a session is complete")
         self.open_button = QPushButton("Open session…")
         self.open_button.setToolTip("Open an existing session to look at it or resume it")
         self.camera_combo = QComboBox()
@@ -177,7 +235,29 @@ class CapturePanel(Panel):
         self.cancel_button = QPushButton("Cancel")
         self.cancel_button.setToolTip("Stop after the photograph in progress; finished ones are kept")
         self.progress = ProgressWithEta()
+        self._status = ""  # the capture's last word, shown again once nothing is missing
         self.preview = ImageCanvas(placeholder="Preview shows one photograph here")
+        # Asked before a capture would reuse a folder that already holds a session.
+        self.ask_label = QLabel("")
+        self.ask_label.setWordWrap(True)
+        self.ask_new = QPushButton("")
+        self.ask_new.setToolTip("Capture into a new session under the next free name")
+        self.ask_resume = QPushButton("")
+        self.ask_resume.setToolTip("Finish the unfinished session with its own camera and sample")
+        self.ask_cancel = QPushButton("Cancel")
+        self.ask_box = QFrame()
+        self.ask_box.setObjectName("ask")
+        self.ask_box.setStyleSheet("QFrame#ask { background: #7a4b00; border-radius: 4px; } "
+                                   "QLabel { color: white; }")
+        ab = QVBoxLayout(self.ask_box)
+        ab.setContentsMargins(8, 6, 8, 6)
+        ab.addWidget(self.ask_label)
+        ar = QHBoxLayout()
+        for b in (self.ask_new, self.ask_resume, self.ask_cancel):
+            ar.addWidget(b)
+        ar.addStretch(1)
+        ab.addLayout(ar)
+        self.ask_box.setVisible(False)
         self.stack = ImageStackView(placeholder="the captured photographs appear here")
 
         session_box = QGroupBox("Session")
@@ -207,6 +287,7 @@ class CapturePanel(Panel):
         ll = QVBoxLayout(left)
         ll.setContentsMargins(0, 0, 0, 0)
         ll.addWidget(session_box)
+        ll.addWidget(self.ask_box)
         ll.addWidget(cam_box)
         ll.addLayout(buttons)
         ll.addWidget(self.progress)
@@ -225,14 +306,17 @@ class CapturePanel(Panel):
         self.pause_button.clicked.connect(self.pause)
         self.resume_button.clicked.connect(self.resume)
         self.cancel_button.clicked.connect(self.cancel)
+        self.ask_new.clicked.connect(self._start_under_next_name)
+        self.ask_resume.clicked.connect(self._resume_asked)
+        self.ask_cancel.clicked.connect(self._stop_asking)
+        for edit in (self.root_edit, self.name_edit):
+            edit.textEdited.connect(lambda _t: self._stop_asking())
+        self.camera_combo.currentIndexChanged.connect(lambda _i: self._camera_changed())
+        self.binning.valueChanged.connect(lambda _v: self._camera_changed())
         self.state.device_changed.connect(lambda _c: self._drop_camera_if_stale())
         self.state.rig_changed.connect(lambda _r: self._drop_camera())
         self.state.model_changed.connect(lambda _m: self._buttons())
         self._buttons()
-
-    @staticmethod
-    def _default_name() -> str:
-        return time.strftime("session-%Y%m%d-%H%M%S")
 
     def _browse_root(self) -> None:
         folder = QFileDialog.getExistingDirectory(self, "Sessions folder", self.root_edit.text())
@@ -244,10 +328,20 @@ class CapturePanel(Panel):
         if folder:
             self.open_session(Path(folder))
 
+    def root(self) -> Path:
+        return Path(self.root_edit.text()).expanduser()
+
     def session_folder(self) -> Path:
-        return Path(self.root_edit.text()).expanduser() / self.name_edit.text().strip()
+        return self.root() / self.name_edit.text().strip()
+
+    def _move_name_on(self, complete: Path) -> None:
+        """A complete session takes no more photographs: while the name field still names it, it
+        moves on to the next free name (a name the user typed meanwhile is left alone)."""
+        if self.session_folder().resolve() == Path(complete).resolve():
+            self.name_edit.setText(next_free_name(Path(complete).parent, Path(complete).name))
 
     def set_session_folder(self, folder: Path) -> None:
+        self._stop_asking()
         self.root_edit.setText(str(folder.parent))
         self.name_edit.setText(folder.name)
 
@@ -266,14 +360,26 @@ class CapturePanel(Panel):
                       (self.state.model is not None, "load a model (step 3)"))
             needs = [what for ok, what in checks if not ok]
             self.progress.end("before capturing: " + " and ".join(needs) if needs else
-                              ("ready: Preview, then Start capture" if self.session is None
-                               else self.progress.format()))
+                              self._status or "ready: Preview, then Start capture")
+
+    def _say(self, text: str) -> None:
+        """The capture's own progress line (not a "before capturing" one): remembered, so it comes
+        back once the device or model it waited for is there again."""
+        self._status = text
+        self.progress.end(text)
+
+    def _report(self, done: int, total: int, message: str = "") -> None:
+        self._status = self.progress.report(done, total, message)
 
     # -- camera ------------------------------------------------------------------------
     def _drop_camera(self) -> None:
         if self.camera is not None and self.worker is None:
             self.camera.close()
         self.camera = self.camera_key = None
+
+    def _camera_changed(self) -> None:
+        self._stop_asking()
+        self.preview.set_image(None)  # the last preview shows another camera or sample
 
     def _drop_camera_if_stale(self) -> None:
         if self.camera_key is not None and self.camera_key[2] is not self.state.virtual:
@@ -289,7 +395,7 @@ class CapturePanel(Panel):
             return
         self._drop_camera()
         self.ctx.settings.set("camera", spec)
-        self.progress.end(f"opening {spec}…")
+        self._say(f"opening {spec}…")
 
         def made(camera) -> None:
             self.camera, self.camera_key = camera, key
@@ -297,7 +403,9 @@ class CapturePanel(Panel):
             then(camera)
 
         self.ctx.run("open camera", make_camera, spec, self.state.rig, self.state.virtual,
-                     self.binning.value(), on_return=made, context=f"Opening camera {spec}")
+                     self.binning.value(), on_return=made,
+                     on_error=lambda _e: self._say(f"{spec} could not be opened — see the message above"),
+                     context=f"Opening camera {spec}")
 
     # -- preview -----------------------------------------------------------------------
     def take_preview(self) -> None:
@@ -307,6 +415,8 @@ class CapturePanel(Panel):
         exposure = self.exposure_ms.value() / 1000
 
         def go(camera) -> None:
+            if pattern is not None:
+                self.state.note_slot_written(0, pattern)
             self.ctx.run("preview", preview_job, camera, client, pattern, exposure,
                          on_return=self._show_preview, context="Preview")
 
@@ -318,8 +428,8 @@ class CapturePanel(Panel):
         self.preview.set_image(rgb_to_qimage(linear_to_srgb8(frame / full)))
         advice = (" — shorten the exposure" if sat > 5
                   else " — lengthen the exposure" if frame.max() < 400 else "")
-        self.progress.end(f"preview at {self.exposure_ms.value():g} ms: max {float(frame.max()):.0f} of 4095 "
-                          f"counts, {sat:.1f} % saturated{advice} (capture meters its own exposure)")
+        self._say(f"preview at {self.exposure_ms.value():g} ms: max {float(frame.max()):.0f} of 4095 "
+                  f"counts, {sat:.1f} % saturated{advice} (capture meters its own exposure)")
         if self.state.step_state(Step.CAPTURE) == StepState.NOT_STARTED:
             self.mark(StepState.NOT_STARTED, "preview taken — Start capture")
 
@@ -334,13 +444,67 @@ class CapturePanel(Panel):
 
     def start(self) -> None:
         folder = self.session_folder()
-        if (folder / "manifest.json").exists():
-            self.open_session(folder)
-            self.resume()
+        if holds_session(folder):
+            self._ask_about(folder)  # never a silent resume: a new sample must not land in it
             return
+        self._stop_asking()
         self.ctx.settings.set("exposure_ms", self.exposure_ms.value())
         self.ctx.settings.set("brackets", self.brackets.value())
         self.with_camera(lambda camera: self._create_and_run(folder, camera))
+
+    def _ask_about(self, folder: Path) -> None:
+        """Say what the folder holds and offer a new session under the next free name, or, for an
+        unfinished session, to finish it with its own camera and sample."""
+        try:
+            session = need_attr("pipeline.acquisition.session", "Session", "Capture sessions").open(folder)
+        except Exception as exc:
+            self.ctx.sink.report(exc, "Opening the session")
+            return
+        done, total = len(session.completed()), session.num_images
+        new_name = next_free_name(self.root(), folder.name)
+        spec, own = self.camera_combo.currentData(), session_camera_spec(session)
+        if session.complete:
+            text = (f"<b>This name is taken.</b> {folder.name} is a complete session ({total} photographs, "
+                    f"{session_sample(session)}); a new capture goes into a new session.")
+        else:
+            text = (f"<b>This name is taken.</b> {folder.name} holds an unfinished session ({done} of "
+                    f"{total} photographs, {session_sample(session)}).")
+            if own is not None and own != spec:
+                text += f" The camera is now set to {spec.partition(':')[2]}."
+            elif own is None:
+                text += " Resume only with the same sample in the rig."
+        self.ask_label.setText(text)
+        self.ask_new.setText(f"Capture into {new_name}")
+        self.ask_resume.setText(f"Resume {folder.name}")
+        self.ask_resume.setVisible(not session.complete)
+        self.ask_box.setVisible(True)
+        self._asked = (folder, session, new_name)
+
+    def _stop_asking(self) -> None:
+        self.ask_box.setVisible(False)
+        self._asked = None
+
+    def _start_under_next_name(self) -> None:
+        if self._asked is None:
+            return
+        self.name_edit.setText(self._asked[2])
+        self._stop_asking()
+        self.start()
+
+    def _resume_asked(self) -> None:
+        """Finish the unfinished session with the camera and binning it was taken with."""
+        if self._asked is None:
+            return
+        folder, session, _new = self._asked
+        self._stop_asking()
+        own = session_camera_spec(session)
+        if own is not None:
+            self.camera_combo.setCurrentIndex(self.camera_combo.findData(own))
+        binning = (session.manifest.get("camera") or {}).get("binning")
+        if isinstance(binning, int) and self.binning.minimum() <= binning <= self.binning.maximum():
+            self.binning.setValue(binning)
+        self.open_session(folder)
+        self.resume()
 
     def _create_and_run(self, folder: Path, camera) -> None:
         self._run(None, camera, (folder, self.state.rig, self.state.model, self.state.calibration_path))
@@ -359,9 +523,13 @@ class CapturePanel(Panel):
         done, total = len(session.completed()), session.num_images
         if session.complete:
             self.mark(StepState.DONE, f"{total} photographs")
+            self._move_name_on(Path(folder))
         else:
             self.mark(StepState.ATTENTION, f"{done} of {total} photographs — Resume to finish")
-        self.progress.report(done, total, "complete" if session.complete else "incomplete")
+        self.progress.setRange(0, max(1, total))
+        self.progress.setValue(done)
+        self._say(f"{Path(folder).name}: {done} of {total} photographs — "
+                  + ("complete" if session.complete else "Resume to finish"))
         self._buttons()
 
     def _fill_stack(self, session) -> None:
@@ -389,6 +557,7 @@ class CapturePanel(Panel):
             self.stack.clear()
             self._stacked = set()
         self.progress.begin(session.num_images if session is not None else 1, "capture")
+        self._status = self.progress.text()
         self.mark(StepState.RUNNING, "capturing")
         self.worker = self.ctx.run("capture", capture_job, session, camera, self.state.client,
                                    self._bracket(), create, on_yield=self._event, on_return=self._done,
@@ -407,20 +576,31 @@ class CapturePanel(Panel):
         if isinstance(event, SessionReady):
             self._session_ready(event.session)
             return
-        self.progress.report(event.done, event.total, event.message)
+        if isinstance(event, PatternsOnDevice):
+            self._patterns_on_device(event.patterns)
+            return
+        self._report(event.done, event.total, event.message)
         if event.stage == "image" and event.index is not None and event.index not in self._stacked:
             session = self.session
             self._stacked.add(event.index)
             self.stack.append(f"pattern {event.index + 1}", lambda i=event.index: session.image(i))
 
+    def _patterns_on_device(self, patterns: np.ndarray) -> None:
+        """``run_capture`` uploads the session's patterns itself: the Patterns step follows. A set
+        larger than the slots is uploaded in groups, so the device ends with another group."""
+        client = self.state.client
+        if client is not None:
+            self.state.set_device_patterns(patterns if len(patterns) <= client.device_info.slots else None)
+
     def _done(self, folder) -> None:
         log.info("capture complete: %s", folder)
         self.mark(StepState.DONE, f"{self.session.num_images} photographs")
+        self._move_name_on(Path(folder))
 
     def _cancelled(self) -> None:
         done = len(self.session.completed()) if self.session else 0
         total = self.session.num_images if self.session else 0
-        self.progress.end(f"cancelled: {done} of {total} photographs kept — Resume to finish")
+        self._say(f"cancelled: {done} of {total} photographs kept — Resume to finish")
         self.mark(StepState.ATTENTION, f"cancelled at {done} of {total} — Resume to finish")
 
     def _finished(self) -> None:
@@ -430,7 +610,7 @@ class CapturePanel(Panel):
     def pause(self) -> None:
         if self.worker is not None:
             self.worker.pause()
-            self.progress.end("paused after the photograph in progress — Resume continues")
+            self._say("paused after the photograph in progress — Resume continues")
             self.mark(StepState.ATTENTION, "paused")
             self._buttons()
 

@@ -20,6 +20,7 @@ from app.studio.parts import MissingPartError, has_part
 from app.studio.session_state import Step, StepState
 
 log = logging.getLogger("lumistage.studio.export")
+NO_MAPS = "no maps yet — reconstruct (step 5) or File ▸ Open maps"
 
 DESCRIPTIONS = {
     "gltf": "glTF 2.0: textured quad, metal-rough + KHR_materials_anisotropy",
@@ -78,7 +79,7 @@ class ExportPanel(Panel):
         self.browse = QPushButton("…")
         self.export_button = QPushButton("Export")
         self.export_button.setToolTip("Write the maps in the chosen format")
-        self.maps_label = QLabel("no maps yet — reconstruct (step 5) or File ▸ Open maps")
+        self.maps_label = QLabel(NO_MAPS)
         self.result = QPlainTextEdit()
         self.result.setReadOnly(True)
         self.result.setPlaceholderText("the written files are listed here")
@@ -112,11 +113,18 @@ class ExportPanel(Panel):
             self.show_notice("")
 
     def _maps_changed(self, folder) -> None:
+        """Other maps (or none): what was written for the previous ones is no longer this step's."""
         ok = folder is not None and self.format_combo.count() > 0
         self.export_button.setEnabled(ok)
+        self.result.clear()
         if folder is not None:
             self.maps_label.setText(f"maps <b>{Path(folder).name}</b> — {folder}")
             self._default_out()
+        else:
+            self.maps_label.setText(NO_MAPS)
+            self.out_edit.clear()
+        if self.state.step_state(Step.EXPORT) != StepState.RUNNING:
+            self.mark(StepState.NOT_STARTED, "")
 
     def _default_out(self) -> None:
         folder = self.state.maps_folder
@@ -147,6 +155,8 @@ class ExportPanel(Panel):
 
     def _done(self, result) -> None:
         path, files = result
+        if self.state.maps_folder is None:
+            return  # the maps were closed while it wrote
         self.result.setPlainText(f"wrote {path}\n" + "\n".join(f"  {f}" for f in files))
         log.info("exported %s", path)
         self.mark(StepState.DONE, f"{Path(path).name}")

@@ -119,6 +119,8 @@ class PatternsPanel(Panel):
         self.loss_plot.setMinimumHeight(180)
         self.gallery = PatternGallery(thumb_width=200)
         self.train_worker = None
+        self._loads = 0  # the number of the latest load: an older one's result is dropped
+        self._remembered_tried = False
 
         load_box = QGroupBox("Model")
         lb = QVBoxLayout(load_box)
@@ -160,11 +162,30 @@ class PatternsPanel(Panel):
         self.upload_button.clicked.connect(self.upload)
         self.train_button.clicked.connect(self.start_training)
         self.train_cancel.clicked.connect(self.stop_training)
-        self.state.device_changed.connect(lambda _c: self._enable())
+        self.state.device_changed.connect(lambda _c: self._device_changed())
+        self.state.device_patterns_changed.connect(self._follow_device)
         self.state.rig_changed.connect(self._rig_changed)
 
     def _enable(self) -> None:
         self.upload_button.setEnabled(self.state.model is not None and self.state.client is not None)
+
+    def _device_changed(self) -> None:
+        self._enable()
+        self._follow_device()
+
+    def _follow_device(self, force: bool = False) -> None:
+        """The step's mark from what the controller holds: done only while the loaded model's
+        patterns are verified on it. A running load, upload or training keeps its own mark."""
+        model = self.state.model
+        if model is None or (not force and self.state.step_state(Step.PATTERNS) == StepState.RUNNING):
+            return
+        name, n = model_name(model), model.num_patterns
+        if self.state.client is None:
+            self.mark(StepState.ATTENTION, f"{name} loaded — connect the device (step 1), then upload")
+        elif self.state.patterns_uploaded:
+            self.mark(StepState.DONE, f"{n} patterns on the device")
+        else:
+            self.mark(StepState.ATTENTION, f"{name} loaded — upload to the device")
 
     def _rig_changed(self, rig) -> None:
         if self.state.model is not None and self.state.model.rig_hash != rig.hash:
@@ -172,6 +193,9 @@ class PatternsPanel(Panel):
             self.gallery.set_patterns(rig, {})
             self.model_label.setText("no model loaded (the rig changed)")
             self.mark(StepState.ATTENTION, "load a model for this rig")
+        if not self._remembered_tried and self.state.model is None:
+            self._remembered_tried = True
+            self.load(self.ctx.settings.get("model"), remembered=True)
 
     def _browse(self) -> None:
         folder = QFileDialog.getExistingDirectory(self, "Model folder")
@@ -180,20 +204,36 @@ class PatternsPanel(Panel):
             self.model_combo.setCurrentIndex(self.model_combo.count() - 1)
 
     # -- load --------------------------------------------------------------------------
-    def load(self, name: str) -> None:
+    def load(self, name: str, remembered: bool = False) -> None:
+        """Load a model on a worker. ``remembered``: the last session's model, reloaded at start;
+        a failure then only goes to the log and the step's note (the user asked for nothing)."""
         rig = self.state.rig
         if rig is None:
             self.show_notice("Load a rig first (step 1).")
             return
+        self._loads += 1
+        number = self._loads
         self.load_button.setEnabled(False)
         self.mark(StepState.RUNNING, f"loading {name}")
-        self.ctx.run("load model", load_models, name, rig, on_return=self._loaded,
-                     on_error=lambda _e: self.mark(StepState.ATTENTION, "the model could not be loaded"),
-                     on_finish=lambda: self.load_button.setEnabled(True),
-                     context=f"Loading model {name}")
 
-    def _loaded(self, result) -> None:
+        def failed(_exc: BaseException) -> None:
+            if number == self._loads:
+                self.mark(StepState.ATTENTION, f"the last model, {Path(name).name}, could not be loaded"
+                          if remembered else "the model could not be loaded")
+
+        self.ctx.run("load model", load_models, name, rig,
+                     on_return=lambda result: self._loaded(result, number), on_error=failed,
+                     on_finish=lambda: self.load_button.setEnabled(not self.ctx.pool.busy("load model")),
+                     context=f"Loading model {name}", report=not remembered)
+
+    def _loaded(self, result, number: int | None = None) -> None:
         model, baseline = result
+        if number is not None and number != self._loads:
+            return  # a newer load was asked for: its result is the one to show
+        rig = self.state.rig
+        if rig is None or model.rig_hash != rig.hash:
+            self.mark(StepState.ATTENTION, "load a model for this rig")  # the rig changed meanwhile
+            return
         self.baseline = baseline
         self.state.set_model(model)
         self.ctx.settings.set("model", str(model.path) if model_name(model) not in SHIPPED
@@ -215,10 +255,7 @@ class PatternsPanel(Panel):
                          "info")
         self._enable()
         log.info("model %s loaded (%d patterns)", model.path, model.num_patterns)
-        name = model_name(model)
-        connected = self.state.client is not None
-        self.mark(StepState.ATTENTION, f"{name} loaded — upload to the device" if connected
-                  else f"{name} loaded — connect the device (step 1), then upload")
+        self._follow_device(force=True)
 
     @staticmethod
     def _float(model):
@@ -236,21 +273,25 @@ class PatternsPanel(Panel):
 
         def job(token):
             client.upload_and_verify(patterns, progress=token.progress)
-            return len(patterns)
+            return patterns
 
         def progress(value) -> None:
             if isinstance(value, tuple) and len(value) >= 2:
                 self.upload_progress.report(int(value[0]), int(value[1]), "uploaded and verified")
 
-        self.ctx.run("upload patterns", job, on_yield=progress, on_return=self._uploaded,
-                     on_error=lambda _e: self.mark(StepState.ATTENTION, "upload failed"),
-                     on_finish=self._enable, context="Uploading the patterns")
+        def failed(_exc: BaseException) -> None:
+            self.state.set_device_patterns(None)  # some slots may hold new bytes, some old
+            self.mark(StepState.ATTENTION, "upload failed")
 
-    def _uploaded(self, n: int) -> None:
+        self.ctx.run("upload patterns", job, on_yield=progress, on_return=self._uploaded,
+                     on_error=failed, on_finish=self._enable, context="Uploading the patterns")
+
+    def _uploaded(self, patterns) -> None:
+        n = len(patterns)
         self.upload_progress.report(n, n, "all verified")
-        self.state.patterns_uploaded = True
         log.info("%d patterns uploaded and verified", n)
         self.mark(StepState.DONE, f"{n} patterns on the device")
+        self.state.set_device_patterns(patterns)  # then the mark follows the device from here on
 
     # -- training ----------------------------------------------------------------------
     def start_training(self) -> None:

@@ -34,6 +34,8 @@ from widgets.image_canvas import ImageCanvas
 from widgets.map_viewer import MapViewer
 
 log = logging.getLogger("lumistage.studio.preview")
+NO_TRUTH = "no ground truth: the comparison needs a virtual-camera session"
+
 
 def comparison_renders() -> list[tuple[str, object, tuple[float, float, float]]]:
     """(name, light, view) of the comparison: the demo's novel lights and view, so the studio's
@@ -115,6 +117,7 @@ class PreviewPanel(Panel):
         super().__init__(ctx, parent)
         self.maps = None
         self.truth = None
+        self.last_metrics: dict | None = None
         self.tabs = QTabWidget()
         self.relight = None
         self.relight_host = QWidget()
@@ -133,7 +136,7 @@ class PreviewPanel(Panel):
         self.light_combo.setToolTip("The novel lights and view of lumistage demo")
         self.compare_button = QPushButton("Compare")
         self.compare_button.setToolTip("Render ground truth and reconstruction under this light and view")
-        self.compare_label = QLabel("no ground truth: the comparison needs a virtual-camera session")
+        self.compare_label = QLabel(NO_TRUTH)
         self.compare_label.setWordWrap(True)
         self.compare_canvases = [ImageCanvas(placeholder=t) for t in
                                  ("ground truth", "reconstruction", "|difference| x 4")]
@@ -242,10 +245,23 @@ class PreviewPanel(Panel):
                                   f"({view[0]:.0f}, {view[1]:.0f}, {view[2]:.0f}) mm")
 
     def open_maps(self, folder: Path) -> None:
-        self.state.set_maps(Path(folder))
+        """Open a maps folder (File ▸ Open maps, ``lumistage open``); a bad one is said here."""
+        from pipeline.errors import LumistageError
+
+        folder = Path(folder)
+        problem = ("the folder does not exist" if not folder.exists() else
+                   "not a folder" if not folder.is_dir() else "")
+        if problem:
+            self.ctx.sink.report(LumistageError(f"{folder}: {problem}"), "Opening the maps")
+            self.state.set_maps(None)
+            self.mark(StepState.ATTENTION, problem)
+            return
+        self.state.set_maps(folder)
 
     def _maps_changed(self, folder) -> None:
+        self._clear_comparison()
         if folder is None:
+            self._clear_maps()
             return
         from pipeline.maps.svbrdf import load_maps
 
@@ -253,6 +269,7 @@ class PreviewPanel(Panel):
             self.maps = load_maps(folder)
         except Exception as exc:
             self.ctx.sink.report(exc, "Opening the maps")
+            self.state.set_maps(None)  # nothing else shows or exports a folder that cannot be read
             self.mark(StepState.ATTENTION, "the maps could not be read")
             return
         self.viewer.set_maps(self.maps, Path(folder).name)
@@ -265,8 +282,23 @@ class PreviewPanel(Panel):
         self.truth = self._find_truth(Path(folder))
         self.compare_button.setEnabled(self.truth is not None)
         self.compare_label.setText("ground truth found: press Compare" if self.truth is not None else
-                                   "no ground truth: the comparison needs a virtual-camera session")
+                                   NO_TRUTH)
         self.mark(StepState.DONE, f"showing {Path(folder).parent.name}/{Path(folder).name}")
+
+    def _clear_comparison(self) -> None:
+        """The comparison belongs to the maps it was rendered from: new maps, no old pictures."""
+        for canvas in self.compare_canvases:
+            canvas.set_image(None)
+        self.last_metrics = None
+        self.compare_label.setText(NO_TRUTH)
+        self.compare_button.setEnabled(False)
+
+    def _clear_maps(self) -> None:
+        self.maps = self.truth = None
+        self.viewer.clear()
+        if self.relight is not None:
+            self.relight.clear_maps()
+        self.mark(StepState.NOT_STARTED, "")
 
     def _find_truth(self, folder: Path):
         """The session's ground truth: the maps folder's session, or the one the studio has open."""
@@ -288,10 +320,15 @@ class PreviewPanel(Panel):
         self.compare_label.setText("rendering…")
         index = self.light_combo.currentData()
         chosen = self.renders if index < 0 else [self.renders[index]]
-        self.ctx.run("compare", compare_all_job, self.maps, self.truth, chosen, on_return=self._compared,
-                     on_finish=lambda: self.compare_button.setEnabled(True), context="Comparison")
+        maps = self.maps
+        self.ctx.run("compare", compare_all_job, maps, self.truth, chosen,
+                     on_return=lambda result: self._compared(result, maps),
+                     on_finish=lambda: self.compare_button.setEnabled(self.truth is not None),
+                     context="Comparison")
 
-    def _compared(self, result) -> None:
+    def _compared(self, result, maps=None) -> None:
+        if maps is not None and maps is not self.maps:
+            return  # other maps were opened while it rendered
         ref, test, diff, scores = result
         for canvas, img in zip(self.compare_canvases, (ref, test, diff), strict=True):
             canvas.set_image(rgb_to_qimage(img))

@@ -126,6 +126,8 @@ class ReconstructPanel(Panel):
             self.progress.end("not reconstructed yet")
             if self.state.step_state(Step.RECONSTRUCT) != StepState.RUNNING:
                 self.mark(StepState.NOT_STARTED, "")
+            if self.state.maps_folder is not None:
+                self.state.set_maps(None)  # the previous session's maps are not this session's
 
     def _load_existing(self, folder: Path) -> None:
         from pipeline.maps.svbrdf import load_maps

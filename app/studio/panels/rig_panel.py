@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import errno
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -25,12 +27,62 @@ from app.studio.errors import ErrorReport
 from app.studio.panels.base import Panel
 from app.studio.parts import find
 from app.studio.session_state import Step, StepState
+from pipeline.errors import DeviceError
 from widgets.led_layout_view import LedLayoutView
 
 log = logging.getLogger("lumistage.studio.rig")
 
 BUILTIN = ("mini", "kang2018-gt", "kang2018")
 DEVICE_MODULES = ("pipeline.device", "pipeline.device.client", "pipeline.device.server")
+
+
+# Why a port could not be opened, from the OS error under pyserial's: one plain phrase each.
+PORT_FAILURES = {
+    errno.ENOENT: "the port does not exist",
+    errno.ENODEV: "the port does not exist",
+    errno.EACCES: "permission denied (is your user in the dialout group?)",
+    errno.EBUSY: "the port is busy (another program has it open)",
+    errno.ECONNREFUSED: "nothing answers at that address (connection refused)",
+    errno.EHOSTUNREACH: "the host cannot be reached",
+    errno.ETIMEDOUT: "the connection timed out",
+}
+
+
+class ConnectError(DeviceError):
+    """The connect job's error: one readable message, and ``note``, the step list's short line."""
+
+    def __init__(self, message: str, note: str) -> None:
+        super().__init__(message)
+        self.note = note
+
+
+def error_chain(exc: BaseException | None):
+    """``exc`` and the exceptions it was raised from (pyserial wraps the OS's error)."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        yield exc
+        exc = exc.__cause__ or exc.__context__
+
+
+def open_failure(url: str, exc: BaseException) -> ConnectError:
+    """Why ``LedControllerClient.open`` failed, said once (its message repeats pyserial's errno
+    text): the port could not be opened, the URL is not one, the controller did not answer, or
+    it answered with something Lumistage cannot use (its own message says what)."""
+    chain = list(error_chain(exc))
+    os_errors = [e for e in chain if isinstance(e, OSError) and e.errno is not None]
+    if os_errors:
+        inner = os_errors[-1]
+        why = PORT_FAILURES.get(inner.errno) or f"the port cannot be opened ({inner.strerror or inner})"
+        return ConnectError(f"cannot open the LED controller at {url}: {why}", why)
+    if any(isinstance(e, ValueError) for e in chain):
+        why = "not a device URL (virtual, a serial port or socket://host:port)"
+        return ConnectError(f"cannot open the LED controller at {url}: {why}", why)
+    if any(isinstance(e, OSError) for e in chain[1:]):  # pyserial's error without an errno
+        return ConnectError(str(exc), "the port cannot be opened")
+    if "answer" in str(exc):  # the port opened, the handshake timed out
+        return ConnectError(str(exc), "the controller did not answer")
+    return ConnectError(str(exc), "the controller cannot be used — see the message above")
 
 
 def open_device(token, rig, url: str):
@@ -42,7 +94,10 @@ def open_device(token, rig, url: str):
         handle = start(rig)
         url = handle.url
     try:
-        client = client_cls.open(url)
+        try:
+            client = client_cls.open(url)
+        except DeviceError as exc:
+            raise open_failure(url, exc) from exc
         info = client.info()
         status = client.status()
     except BaseException:
@@ -53,11 +108,14 @@ def open_device(token, rig, url: str):
         client.close()
         if handle is not None:
             handle.stop()
-        from pipeline.errors import DeviceError
-
-        raise DeviceError(f"{url}: the controller drives {info.num_leds} LEDs but rig {rig.name!r} "
-                          f"has {rig.num_leds}; pick the rig that matches the hardware")
+        raise ConnectError(f"{url}: the controller drives {info.num_leds} LEDs but rig {rig.name!r} "
+                           f"has {rig.num_leds}; pick the rig that matches the hardware",
+                           "the controller does not match the rig")
     return client, handle, url, info, status
+
+
+def leds_on_text(n: int) -> str:
+    return f"{n} LED{'' if n == 1 else 's'} on"
 
 
 class RigPanel(Panel):
@@ -170,6 +228,7 @@ class RigPanel(Panel):
         self.watch = QTimer(self)
         self.watch.setInterval(250)
         self.watch.timeout.connect(self._watch_leds)
+        self._status_again = False
         self._device_changed(None)
 
     # -- rig ---------------------------------------------------------------------------
@@ -235,17 +294,23 @@ class RigPanel(Panel):
         self.mark(StepState.DONE, f"{self.state.rig.name} on {where}")
 
     def _connect_failed(self, exc: BaseException) -> None:
-        self.info_text.setPlainText(f"not connected: {exc}")
-        self.mark(StepState.ATTENTION, "the controller did not answer")
+        # The message itself is in the error bar and the log; here only what to do about it.
+        self.info_text.setPlainText("not connected — see the message above")
+        self.mark(StepState.ATTENTION, getattr(exc, "note", "could not connect — see the message above"))
 
     def _show_info(self, info, status) -> None:
+        if self.state.client is None:
+            return  # a status read that finished after a disconnect
         shown = "none" if status.shown_slot is None else str(status.shown_slot)
         self.info_text.setPlainText(
             f"INFO   protocol {info.protocol_version}, firmware {info.firmware!r}, "
             f"{info.num_leds} LEDs, {info.slots} pattern slots\n"
-            f"STATUS shown slot {shown}, {status.leds_on} LEDs on, "
-            f"uploaded slots {list(status.uploaded_slots) or 'none'}, errors {status.error_count}\n"
+            f"STATUS shown slot {shown}, {leds_on_text(status.leds_on)}, "
+            f"uploaded slots {list(status.uploaded_slots) or 'none'}, errors {status.error_count} "
+            f"(read {time.strftime('%H:%M:%S')})\n"
             f"device {'virtual rig on ' if self.state.virtual is not None else ''}{self.state.device_url}")
+        if status.leds_on == 0 and self.state.virtual is None and self.state.rig is not None:
+            self.layout_view.set_values(np.zeros(self.state.rig.num_leds))  # a real device: all off
 
     def disconnect_device(self) -> None:
         self.state.disconnect_device()
@@ -267,11 +332,26 @@ class RigPanel(Panel):
         client = self.state.client
         if client is None:
             return
+        if self.ctx.pool.busy("status"):
+            self._status_again = True  # the LEDs changed during the read: read once more after it
+            return
 
         def job(_token):
             return client.info(), client.status()
 
-        self.ctx.run("status", job, on_return=lambda r: self._show_info(*r), context="Reading STATUS")
+        self._status_again = False
+        self.ctx.run("status", job, on_return=lambda r: self._show_info(*r),
+                     on_finish=self._status_read, context="Reading STATUS")
+
+    def _status_read(self) -> None:
+        if self._status_again:
+            QTimer.singleShot(0, self.refresh_status)  # after this worker has left the pool
+
+    def showEvent(self, event) -> None:
+        # Other steps (preview, upload, capture, calibration) drive the LEDs too: the STATUS
+        # shown here is read again whenever the step is looked at (the client is thread-safe).
+        super().showEvent(event)
+        self.refresh_status()
 
     # -- tests -------------------------------------------------------------------------
     def _device_job(self, name: str, fn, shown: np.ndarray | None) -> None:
@@ -312,6 +392,7 @@ class RigPanel(Panel):
             c.upload_pattern(0, values)
             c.show(0)
 
+        self.state.note_slot_written(0, values)
         self._device_job("show pattern", fn, values / 255.0)
 
     def _model_changed(self, model) -> None:
@@ -326,6 +407,8 @@ class RigPanel(Panel):
         state = virtual.controller.led_state()
         if self.layout_view.values is None or not np.array_equal(state, self.layout_view.values):
             self.layout_view.set_values(state)
+            if self.isVisible():
+                self.refresh_status()  # the STATUS text follows the layout
 
     def _hovered(self, index: int) -> None:
         self.hover_label.setText(self.layout_view.describe(index) if index >= 0

@@ -1,0 +1,186 @@
+"""Bounded memory for every accepted input (issue 20): each command that allocates by a size the
+user gives estimates its peak and refuses, before allocating, with one line giving the estimate
+and the limit (pipeline.memory_budget).
+
+The limit is fixed per test with LUMISTAGE_MEMORY_LIMIT, so no test depends on this machine's
+free memory; the step that would allocate is replaced by one that fails the test, so code
+without the bound fails here instead of exhausting the machine.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from test_export_fixtures import varied_maps
+from test_reconstruct import _capture, _uniform_sample
+
+from app.cli.main import main
+from pipeline.errors import LumistageError
+
+LIMIT_ENV = "LUMISTAGE_MEMORY_LIMIT"
+
+
+class Allocated(Exception):  # noqa: N818 (what happened, not an error kind)
+    """The large allocation started: the bound did not refuse first."""
+
+
+def _must_not_run(*args, **kwargs):
+    raise Allocated("the job started allocating before its memory was checked")
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory, mini_rig):
+    return _capture(tmp_path_factory.mktemp("mem") / "session", mini_rig, _uniform_sample(6))
+
+
+# ---- the budget ---------------------------------------------------------------------------------------
+
+def test_memory_limit_comes_from_the_environment_or_the_available_memory(monkeypatch):
+    import pipeline.memory_budget as mb
+
+    monkeypatch.setenv(LIMIT_ENV, "1.5G")
+    assert mb.memory_limit().bytes == 3 << 29
+    monkeypatch.setenv(LIMIT_ENV, "lots")
+    with pytest.raises(LumistageError, match="LUMISTAGE_MEMORY_LIMIT='lots': expected a size"):
+        mb.memory_limit()
+    monkeypatch.delenv(LIMIT_ENV)
+    for available, limit in [(10 << 30, 8 << 30), (1 << 40, mb.MEMORY_CAP_BYTES),
+                             (100 << 20, mb.MEMORY_FLOOR_BYTES), (None, mb.MEMORY_CAP_BYTES)]:
+        monkeypatch.setattr(mb, "available_memory", lambda a=available: a)
+        assert mb.memory_limit().bytes == limit
+    assert mb.available_memory() is None or mb.available_memory() >= 0
+
+
+# ---- reconstruct --resolution and --chunk --------------------------------------------------------------
+
+def test_reconstruct_refuses_a_resolution_beyond_the_memory_budget(session, tmp_path, monkeypatch, capsys):
+    """The tester's case: --resolution 8192 on a small session grew to 23 GB and was killed."""
+    import pipeline.reconstruct as rec
+
+    monkeypatch.setenv(LIMIT_ENV, "4G")
+    monkeypatch.setattr(rec, "texel_pixels", _must_not_run)  # the grid's first large arrays
+    out = tmp_path / "maps"
+    assert main(["reconstruct", str(session), "--out", str(out), "--resolution", "8192"]) == 1
+    err = _one_line_error(capsys)
+    assert err.startswith("lumistage: error: reconstruction of 8,192 x 8,192 texels (--resolution 8192) "
+                          "needs about 40.1 GiB of memory, above the limit of 4.0 GiB "
+                          "(LUMISTAGE_MEMORY_LIMIT=4G); use a lower --resolution"), err
+    assert not out.exists()
+
+
+def test_reconstruct_refuses_a_chunk_beyond_the_memory_budget(session, tmp_path, monkeypatch, capsys):
+    import pipeline.reconstruct as rec
+
+    monkeypatch.setenv(LIMIT_ENV, "64M")
+    monkeypatch.setattr(rec, "texel_pixels", _must_not_run)
+    out = tmp_path / "maps"
+    args = ["reconstruct", str(session), "--out", str(out), "--resolution", "32"]
+    assert main([*args, "--chunk", "1000000"]) == 1
+    err = _one_line_error(capsys)
+    assert "reconstruction with --chunk 1000000 (up to 800 pixels x 640 LEDs at a time) needs about" in err
+    assert err.endswith("use a smaller --chunk")
+    with pytest.raises(Allocated):  # a small chunk of the same job fits: the check lets it start
+        list(rec.reconstruct_steps(session, out, chunk_pixels=64, resolution=32))
+
+
+def test_a_default_reconstruction_is_far_inside_a_small_budget(session):
+    """The bound must not refuse ordinary jobs: the default run of the test session needs a few MB."""
+    from pipeline.acquisition.session import Session
+    from pipeline.memory_budget import reconstruct_estimate
+    from pipeline.reconstruct import RAM_BUDGET_BYTES, texel_grid
+
+    s = Session.open(session)
+    h, w = texel_grid(s).shape
+    cw, ch = s.image_size()
+    est = reconstruct_estimate(h * w, cw * ch, s.num_images, s.rig().num_leds, 2048, RAM_BUDGET_BYTES)
+    assert est.total < 16 << 20
+
+
+# ---- export, render, lumitexel, demo ---------------------------------------------------------------------
+
+def test_export_refuses_a_sample_resolution_beyond_the_memory_budget(tmp_path, monkeypatch, capsys):
+    import app.cli.cmd_export as cmd
+
+    monkeypatch.setenv(LIMIT_ENV, "1G")
+    monkeypatch.setattr(cmd, "load_source", _must_not_run)  # builds the 4096 x 4096 sample
+    out = tmp_path / "s.glb"
+    assert main(["export", "leather", "--resolution", "4096", "--format", "gltf", "--out", str(out),
+                 "--check"]) == 1
+    err = _one_line_error(capsys)
+    assert ("export --check of 4,096 x 4,096 texels (--resolution 4096) needs about 16.0 GiB of memory, "
+            "above the limit of 1.0 GiB") in err and "use a lower --resolution or leave out --check" in err
+    assert not out.exists()
+
+
+def test_export_of_maps_in_memory_is_bounded_too(tmp_path, monkeypatch):
+    """The studio hands export_maps the maps it loaded: the bound holds there as well."""
+    from pipeline.export import export_maps
+
+    monkeypatch.setenv(LIMIT_ENV, "64K")
+    with pytest.raises(LumistageError, match=r"export of 16 x 12 texels needs about 84.0 KiB of memory, "
+                                             r"above the limit of 64.0 KiB"):
+        export_maps(varied_maps(), "gltf", tmp_path / "s.gltf")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_render_refuses_maps_beyond_the_memory_budget_before_reading_them(tmp_path, monkeypatch, capsys):
+    import pipeline.maps.svbrdf as svbrdf
+    from pipeline.maps.render import PointLight, render_maps
+    from pipeline.maps.svbrdf import save_maps
+
+    maps = varied_maps(h=64, w=64)
+    folder = save_maps(maps, tmp_path / "maps")
+    monkeypatch.setenv(LIMIT_ENV, "512K")
+    monkeypatch.setattr(svbrdf, "load_maps", _must_not_run)
+    out = tmp_path / "r.png"
+    assert main(["render", str(folder), "--light", "point:0,0,300", "--out", str(out)]) == 1
+    err = _one_line_error(capsys)
+    assert (f"render of 64 x 64 texels ({folder}) needs about 1.5 MiB of memory, above the limit of "
+            "512.0 KiB") in err
+    assert not out.exists()
+    with pytest.raises(LumistageError, match="render of 64 x 64 texels"):
+        render_maps(maps, PointLight((0.0, 0.0, 300.0)), (0.0, -200.0, 200.0))
+
+
+def _points(path: Path, n: int) -> Path:
+    point = {"position": [0, 0, 0], "normal": [0, 0, 1], "tangent": [1, 0, 0], "rho_d": 0.5, "rho_s": 0.5,
+             "alpha_x": 0.1, "alpha_y": 0.2}
+    path.write_text(json.dumps([point] * n))
+    return path
+
+
+def test_lumitexel_refuses_points_beyond_the_memory_budget(tmp_path, monkeypatch, capsys):
+    import pipeline.physics.lumitexel as lumitexel
+
+    points = _points(tmp_path / "p.json", 1000)
+    monkeypatch.setattr(lumitexel, "render_lumitexels", _must_not_run)
+    monkeypatch.setenv(LIMIT_ENV, "100M")
+    out = tmp_path / "m.npy"
+    assert main(["lumitexel", "--rig", "kang2018", "--points", str(points), "--out", str(out)]) == 1
+    err = _one_line_error(capsys)
+    assert f"{points}: rendering 1,000 lumitexels of 10,240 LEDs needs about 1.1 GiB of memory" in err
+    monkeypatch.setenv(LIMIT_ENV, "1K")  # the file itself, before it is parsed
+    assert main(["lumitexel", "--rig", "mini", "--points", str(points), "--out", str(out)]) == 1
+    assert f"{points}: reading 125.0 KiB of points needs about 1.5 MiB" in _one_line_error(capsys)
+    assert not out.exists()
+
+
+def test_demo_refuses_a_resolution_beyond_the_memory_budget(tmp_path, monkeypatch, capsys):
+    import pipeline.demo as demo
+
+    monkeypatch.setenv(LIMIT_ENV, "2G")
+    monkeypatch.setattr(demo, "run_demo_steps", _must_not_run)
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--resolution", "4096"]) == 1
+    err = _one_line_error(capsys)
+    assert "demo of 4,096 x 4,096 texels (--resolution 4096) on mini needs about" in err
+    assert err.endswith("use a lower --resolution or a larger --binning")
+    assert not out.exists()
