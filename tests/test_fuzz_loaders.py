@@ -289,7 +289,10 @@ def test_fuzzed_model_sidecars(model_template: Path, rnd: random.Random) -> None
     with scratch() as tmp:
         folder = tmp / "model"
         folder.mkdir()
-        os.link(model_template / "weights.safetensors", folder / "weights.safetensors")
+        try:  # the 6 MB of weights are never changed: a hard link spares copying them
+            os.link(model_template / "weights.safetensors", folder / "weights.safetensors")
+        except OSError:
+            shutil.copy(model_template / "weights.safetensors", folder)
         write_json(folder / "model.json", doc)
         try:
             model = load_model(folder)
@@ -343,16 +346,9 @@ def exercise_session(folder: Path) -> None:
     assert s.patterns().shape[0] == s.num_images
 
 
-# What the fuzzer finds in pipeline/acquisition/session.py (owned elsewhere, not fixed here):
-# Session.open validates only some fields, so damaged manifests load and then crash a reader,
-# or load holding NaN. Each is pinned by a strict xfail case below.
-SESSION_BUGS = ("Session.open validates only part of the manifest: NaN/Infinity load; absurd or "
-                "inconsistent num_images loads; image_size, records and patterns then raise KeyError, "
-                "TypeError, ValueError or FileNotFoundError; PinholeCamera.from_json raises OverflowError")
-
-
-@pytest.mark.xfail(reason=SESSION_BUGS, strict=False)
-@settings(FUZZ, max_examples=60, phases=[Phase.explicit, Phase.generate])  # no shrinking: an xfail case
+# Session manifests: Session.open validates the whole manifest once (each case below was a
+# crash or a NaN that loaded before it did).
+@settings(FUZZ, max_examples=60, phases=[Phase.explicit, Phase.generate])
 @given(rnd=RANDOMS)
 def test_fuzzed_session_manifests(session_template: Path, rnd: random.Random) -> None:
     doc = mutated(rnd, json.loads((session_template / "manifest.json").read_text()))
@@ -394,8 +390,7 @@ SESSION_CASES = [  # (id, edit of the manifest, the bug it shows): one per bug t
 ]
 
 
-@pytest.mark.parametrize("edit", [pytest.param(e, marks=pytest.mark.xfail(reason=r, strict=True), id=i)
-                                  for i, e, r in SESSION_CASES])
+@pytest.mark.parametrize("edit", [pytest.param(e, id=i) for i, e, r in SESSION_CASES])
 def test_damaged_session_manifest_is_refused(session_template: Path, tmp_path: Path,
                                              edit: Callable[[dict[str, Any]], None]) -> None:
     folder = Path(shutil.copytree(session_template, tmp_path / "s"))

@@ -72,10 +72,11 @@ def fake_session(folder: Path, rig, maps: bool = False):
     from pipeline.maps.svbrdf import save_maps
 
     patterns = np.zeros((2, rig.num_leds), np.uint8)
-    camera = {"kind": "virtual", "sample": "leather", "binning": 8}
+    model = PinholeCamera.from_rig(rig.camera).resized(32, 25)  # the binning-8 mini camera
+    camera = {"kind": "virtual", "sample": "leather", "binning": 8, "width": 32, "height": 25}
     truth = builtin_sample("leather", 16) if maps else None
     session = Session.create(folder, rig=rig, kind="patterns", camera=camera,
-                             camera_model=PinholeCamera.from_rig(rig.camera), patterns=patterns,
+                             camera_model=model, patterns=patterns,
                              ground_truth=truth)
     if maps:
         save_maps(builtin_sample("leather", 16), folder / "maps")
@@ -101,12 +102,14 @@ def test_a_complete_session_never_swallows_a_new_capture(window, qtbot, tmp_path
     cap.camera_combo.setCurrentIndex(cap.camera_combo.findData("virtual:leather"))
     cap.name_edit.setText("session-001")
     shots = {i: r.sha256 for i, r in Session.open(first).records().items()}
+    before = cap.progress.text()  # the first capture's own report
     cap.start_button.click()
     qtbot.wait(300)
     assert not cap.ask_box.isHidden() and "complete" in cap.ask_label.text()
     assert cap.worker is None and cap.ask_resume.isHidden()
     assert {i: r.sha256 for i, r in Session.open(first).records().items()} == shots
-    assert "0 s" not in cap.progress.text()
+    # no "resumed ... session complete" report of a capture that took no photograph
+    assert cap.progress.text() == before
 
     # the answer: a new session, with the new sample in it
     assert cap.ask_new.text() == "Capture into session-002"

@@ -21,6 +21,9 @@ from pipeline.errors import FileFormatError, LumistageError
 from pipeline.physics.rig import Camera, SampleRegion
 
 DEFAULT_REGION = SampleRegion(center=(0.0, 0.0), size=(120.0, 120.0))
+MAX_ABS = 1e12  # largest magnitude of a number in K, R, t or dist (pixels, mm): beyond it, a damaged file
+MAX_SIDE = 65_536  # largest image width or height, pixels
+MIN_FOCAL = 1e-3  # smallest focal length, pixels (a denormal one makes K^-1 infinite)
 
 
 @dataclass(frozen=True)
@@ -106,24 +109,34 @@ class PinholeCamera:
 
     @classmethod
     def from_json(cls, raw: Any, path: str, where: str) -> PinholeCamera:
-        """Validate a camera block of a session manifest or calibration file."""
+        """Validate a camera block of a session manifest or calibration file.
+
+        Every number must be a JSON number (not a string, not a boolean), finite and at most
+        ``MAX_ABS`` in magnitude, so later arithmetic (R R^T, K^-1, projections) cannot overflow.
+        """
         if not isinstance(raw, dict):
             raise FileFormatError(path, where, "must be an object")
 
         def arr(key: str, shape: tuple[int, ...] | None) -> np.ndarray:
+            if key not in raw:
+                raise FileFormatError(path, f"{where}.{key}", "is missing")
+            if not _all_numbers(raw[key]):
+                raise FileFormatError(path, f"{where}.{key}", "must be numbers")
             try:
                 a = np.asarray(raw[key], dtype=np.float64)
-            except KeyError:
-                raise FileFormatError(path, f"{where}.{key}", "is missing") from None
-            except (TypeError, ValueError):
-                raise FileFormatError(path, f"{where}.{key}", "must be numbers") from None
+            except (TypeError, ValueError, OverflowError):  # ragged lists; an integer beyond float64
+                raise FileFormatError(path, f"{where}.{key}", f"must be numbers of magnitude <= {MAX_ABS:g}"
+                                      ) from None
             if (shape is not None and a.shape != shape) or not np.all(np.isfinite(a)):
                 raise FileFormatError(path, f"{where}.{key}", f"must be finite numbers of shape {shape}")
+            if np.any(np.abs(a) > MAX_ABS):
+                raise FileFormatError(path, f"{where}.{key}", f"must be numbers of magnitude <= {MAX_ABS:g}")
             return a
 
         for key in ("width", "height"):
-            if not isinstance(raw.get(key), int) or raw[key] <= 0:
-                raise FileFormatError(path, f"{where}.{key}", "must be a positive integer")
+            value = raw.get(key)
+            if isinstance(value, bool) or not isinstance(value, int) or not 0 < value <= MAX_SIDE:
+                raise FileFormatError(path, f"{where}.{key}", f"must be a positive integer <= {MAX_SIDE}")
         dist = arr("dist", None).reshape(-1)
         if dist.size not in (4, 5, 8, 12, 14):
             raise FileFormatError(path, f"{where}.dist", "must hold 4, 5, 8, 12 or 14 coefficients")
@@ -131,9 +144,19 @@ class PinholeCamera:
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
             raise FileFormatError(path, f"{where}.R", "must be a rotation matrix")
         K = arr("K", (3, 3))
-        if K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise FileFormatError(path, f"{where}.K", "focal lengths must be positive")
+        if not (K[0, 0] >= MIN_FOCAL and K[1, 1] >= MIN_FOCAL):
+            raise FileFormatError(path, f"{where}.K",
+                                  f"focal lengths must be positive (at least {MIN_FOCAL:g} pixels)")
+        if not np.allclose([K[1, 0], K[2, 0], K[2, 1], K[2, 2]], [0, 0, 0, 1], rtol=0, atol=1e-9):
+            raise FileFormatError(path, f"{where}.K", "must be upper triangular with last row 0 0 1")
         return cls(raw["width"], raw["height"], K, R, arr("t", (3,)), dist)
+
+
+def _all_numbers(value: Any, depth: int = 0) -> bool:
+    """Whether ``value`` is a JSON number or (nested, at most 3 deep) lists of them; booleans are not."""
+    if isinstance(value, list):
+        return depth < 3 and all(_all_numbers(v, depth + 1) for v in value)
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def as_pinhole(camera: Camera | PinholeCamera) -> PinholeCamera:

@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
+import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath, PureWindowsPath
@@ -49,6 +51,10 @@ PATTERNS_VERSION = 1
 MANIFEST = "manifest.json"
 LOCK = "capture.lock"
 KINDS = ("patterns", "olat")
+MAX_IMAGES = 65_535  # a session's largest image count (patterns or OLAT LEDs)
+MAX_LEDS = 65_535
+MAX_SIDE = 65_536  # largest camera.width / camera.height, pixels
+_SHA256 = re.compile(r"[0-9a-f]{64}")
 
 
 def write_patterns(path: Path, patterns: np.ndarray, rig: Rig) -> None:
@@ -153,10 +159,9 @@ def _inside(manifest: Path, name: str, value: Any) -> str:
 
 
 def _check_file_names(doc: dict[str, Any], manifest: Path) -> None:
-    """Every file the manifest names must lie inside the session folder (no ../, no absolute path)."""
-    for i, rec in enumerate(doc["images"]):
-        _inside(manifest, f"images[{i}].file", rec["file"])
-        _inside(manifest, f"images[{i}].flags_file", rec["flags_file"])
+    """Every file the manifest names must lie inside the session folder (no ../, no absolute path).
+
+    The image records' files are checked with the records (``_check_records``)."""
     for name in ("rig", "patterns"):
         section = doc.get(name)
         if isinstance(section, dict) and "file" in section:
@@ -166,6 +171,130 @@ def _check_file_names(doc: dict[str, Any], manifest: Path) -> None:
         _inside(manifest, "olat.rig.file", olat_rig["file"])
     if doc.get("ground_truth") is not None:
         _inside(manifest, "ground_truth", doc["ground_truth"])
+
+
+def _show(value: Any) -> str:
+    text = repr(value) if not isinstance(value, int) or abs(value) < 10**30 else "a huge integer"
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _member(obj: Any, manifest: Path, where: str, key: str, kind: type | tuple[type, ...]) -> Any:
+    """``obj[key]`` of type ``kind`` (a bool is no int); errors name ``where.key``."""
+    name = f"{where}.{key}" if where else key
+    if not isinstance(obj, dict):
+        raise FileFormatError(manifest, where, "must be an object")
+    if key not in obj:
+        raise FileFormatError(manifest, name, "is missing")
+    value = obj[key]
+    if (isinstance(value, bool) and kind is not bool) or not isinstance(value, kind):
+        want = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+        raise FileFormatError(manifest, name, f"must be {want}, got {_show(value)}")
+    return value
+
+
+def _int(obj: Any, manifest: Path, where: str, key: str, lo: int, hi: int) -> int:
+    value = _member(obj, manifest, where, key, int)
+    if not lo <= value <= hi:
+        raise FileFormatError(manifest, f"{where}.{key}" if where else key,
+                              f"must be an integer in {lo}..{hi}, got {_show(value)}")
+    return value
+
+
+def _sha256(obj: Any, manifest: Path, where: str, key: str) -> str:
+    value = _member(obj, manifest, where, key, str)
+    if not _SHA256.fullmatch(value):
+        raise FileFormatError(manifest, f"{where}.{key}",
+                              f"must be a SHA-256 (64 hex digits), got {_show(value)}")
+    return value
+
+
+def _check_finite(doc: Any, manifest: Path) -> None:
+    """No NaN or Infinity anywhere in the manifest (Python's json reads both)."""
+    try:
+        json.dumps(doc, allow_nan=False)  # the quick check (C speed); the walk below names the field
+        return
+    except ValueError:
+        pass
+    stack: list[tuple[str, Any]] = [("", doc)]
+    while stack:
+        where, value = stack.pop()
+        if isinstance(value, float) and not math.isfinite(value):
+            raise FileFormatError(manifest, where or "(document)", f"must be a finite number, got {value!r}")
+        if isinstance(value, dict):
+            stack.extend((f"{where}.{k}" if where else str(k), v) for k, v in value.items())
+        elif isinstance(value, list):
+            stack.extend((f"{where}[{i}]", v) for i, v in enumerate(value))
+
+
+def _check_records(images: list[Any], manifest: Path, n: int) -> None:
+    """Every image record holds the fields ``records()`` reads, with sane values; indices are unique."""
+    seen: set[int] = set()
+    for i, rec in enumerate(images):
+        where = f"images[{i}]"
+        index = _member(rec, manifest, where, "index", int)
+        if not 0 <= index < n:
+            raise FileFormatError(manifest, f"{where}.index", f"{_show(index)} is out of range 0..{n - 1}")
+        if index in seen:
+            raise FileFormatError(manifest, f"{where}.index", f"image {index} is recorded twice")
+        seen.add(index)
+        for key in ("file", "flags_file"):
+            _inside(manifest, f"{where}.{key}", _member(rec, manifest, where, key, str))
+        _sha256(rec, manifest, where, "sha256")
+        _sha256(rec, manifest, where, "flags_sha256")
+        _member(rec, manifest, where, "timestamp_utc", str)
+        exposures = _member(rec, manifest, where, "exposures_s", list)
+        if not exposures:
+            raise FileFormatError(manifest, f"{where}.exposures_s", "is empty")
+        for j, t in enumerate(exposures):
+            if isinstance(t, bool) or not isinstance(t, int | float) or not 0 < t < math.inf:
+                raise FileFormatError(manifest, f"{where}.exposures_s[{j}]",
+                                      f"must be a positive number of seconds, got {_show(t)}")
+        gain = _member(rec, manifest, where, "gain", (int, float))
+        if not 0 < gain < math.inf:
+            raise FileFormatError(manifest, f"{where}.gain", f"must be a positive number, got {_show(gain)}")
+        for key in ("saturated_pixels", "dark_pixels"):
+            _int(rec, manifest, where, key, 0, MAX_SIDE * MAX_SIDE * 3)
+
+
+def _check_manifest(doc: dict[str, Any], manifest: Path) -> None:
+    """Validate every field a reader of the session relies on; errors name the file and the field."""
+    _check_finite(doc, manifest)
+    kind = _member(doc, manifest, "", "kind", str)
+    if kind not in KINDS:
+        raise FileFormatError(manifest, "kind", f"must be one of {KINDS}, got {_show(kind)}")
+    if "complete" in doc:
+        _member(doc, manifest, "", "complete", bool)
+    rig = _member(doc, manifest, "", "rig", dict)
+    _member(rig, manifest, "rig", "name", str)
+    _member(rig, manifest, "rig", "hash", str)
+    num_leds = _int(rig, manifest, "rig", "num_leds", 1, MAX_LEDS)
+    n = _int(doc, manifest, "", "num_images", 1, MAX_IMAGES)
+    camera = _member(doc, manifest, "", "camera", dict)
+    for key in ("width", "height"):
+        _int(camera, manifest, "camera", key, 1, MAX_SIDE)
+    PinholeCamera.from_json(doc.get("camera_model"), str(manifest), "camera_model")
+    _check_records(_member(doc, manifest, "", "images", list), manifest, n)
+    if kind == "patterns":
+        patterns = _member(doc, manifest, "", "patterns", dict)
+        _member(patterns, manifest, "patterns", "file", str)
+        _sha256(patterns, manifest, "patterns", "sha256")
+        count = _int(patterns, manifest, "patterns", "count", 1, MAX_IMAGES)
+        if count != n:
+            raise FileFormatError(manifest, "num_images", f"is {n} but patterns.count is {count}")
+    else:
+        olat = _member(doc, manifest, "", "olat", dict)
+        olat_rig = _member(olat, manifest, "olat", "rig", dict)
+        _member(olat_rig, manifest, "olat.rig", "name", str)
+        _member(olat_rig, manifest, "olat.rig", "hash", str)
+        _int(olat, manifest, "olat", "value", 0, 255)
+        leds = _member(olat, manifest, "olat", "device_leds", list)
+        if len(leds) != n:
+            raise FileFormatError(manifest, "olat.device_leds", f"has {len(leds)} entries for {n} images")
+        for j, led in enumerate(leds):
+            if isinstance(led, bool) or not isinstance(led, int) or not 0 <= led < num_leds:
+                raise FileFormatError(manifest, f"olat.device_leds[{j}]",
+                                      f"must be an LED index in 0..{num_leds - 1}, got {_show(led)}")
+    _check_file_names(doc, manifest)
 
 
 _IMAGES_PLACEHOLDER = "\u0000images\u0000"
@@ -261,37 +390,13 @@ class Session:
 
     @classmethod
     def open(cls, folder: str | Path) -> Session:
+        """The session in ``folder``, its manifest validated once (docs/session.md), so readers trust it."""
         folder = Path(folder)
         path = folder / MANIFEST
         if not path.exists():
             raise LumistageError(f"{folder}: not a Lumistage session (no {MANIFEST})")
         doc = read_json(path, SESSION_FORMAT, SESSION_VERSION)
-        kind = field(doc, path, "kind", str)
-        if kind not in KINDS:
-            raise FileFormatError(path, "kind", f"must be one of {KINDS}, got {kind!r}")
-        field(doc, path, "rig.name", str)
-        field(doc, path, "rig.hash", str)
-        n = field(doc, path, "num_images", int)
-        if n <= 0:
-            raise FileFormatError(path, "num_images", "must be positive")
-        field(doc, path, "camera", dict)
-        PinholeCamera.from_json(doc.get("camera_model"), str(path), "camera_model")
-        images = field(doc, path, "images", list)
-        for i, rec in enumerate(images):
-            where = f"images[{i}]"
-            for key, kind_ in (("index", int), ("file", str), ("sha256", str), ("flags_file", str),
-                               ("flags_sha256", str), ("exposures_s", list)):
-                if not isinstance(rec, dict) or not isinstance(rec.get(key), kind_):
-                    raise FileFormatError(path, f"{where}.{key}", f"must be {kind_.__name__}")
-            if not 0 <= rec["index"] < n:
-                raise FileFormatError(path, f"{where}.index", f"{rec['index']} is out of range 0..{n - 1}")
-        if kind == "patterns":
-            field(doc, path, "patterns.file", str)
-        else:
-            leds = field(doc, path, "olat.device_leds", list)
-            if len(leds) != n:
-                raise FileFormatError(path, "olat.device_leds", f"has {len(leds)} entries for {n} images")
-        _check_file_names(doc, path)
+        _check_manifest(doc, path)
         return cls(folder, doc)
 
     # ------------------------------------------------------------------ reading
@@ -310,19 +415,25 @@ class Session:
 
     def rig(self) -> Rig:
         """The capture rig (from the session's copy), checked against the recorded hash."""
-        return self._load_rig(self.manifest["rig"])
+        return self._load_rig(self.manifest["rig"], "rig")
 
     def olat_rig(self) -> Rig:
         """The rig whose lumitexel an OLAT session samples (image k = its LED k)."""
         if self.kind != "olat":
             raise LumistageError(f"{self.folder}: not an OLAT session")
-        return self._load_rig(self.manifest["olat"]["rig"])
+        return self._load_rig(self.manifest["olat"]["rig"], "olat.rig")
 
-    def _load_rig(self, info: dict[str, Any]) -> Rig:
+    def _load_rig(self, info: dict[str, Any], where: str) -> Rig:
         path = self.folder / str(info.get("file", "rig.json"))
-        rig = load_rig(path) if path.exists() else load_rig(info["name"])
+        if path.is_file():
+            rig = load_rig(path)
+        else:  # no copy in the folder: the built-in rig of that name
+            try:
+                rig = load_rig(info["name"])
+            except LumistageError as exc:
+                raise LumistageError(f"{path}: the session's copy of its rig is missing, and {exc}") from None
         if rig.hash != info["hash"]:
-            raise FileFormatError(self.folder / MANIFEST, "rig.hash", f"does not match {path}")
+            raise FileFormatError(self.folder / MANIFEST, f"{where}.hash", f"does not match {path}")
         return rig
 
     def patterns(self) -> np.ndarray:
@@ -331,10 +442,20 @@ class Session:
         if self.kind == "patterns":
             info = self.manifest["patterns"]
             path = self.folder / info["file"]
-            if info.get("sha256") and sha256_file(path) != info["sha256"]:
+            if not path.is_file():
+                raise FileFormatError(self.folder / MANIFEST, "patterns.file",
+                                      f"{path} (the session's patterns) is missing")
+            if sha256_file(path) != info["sha256"]:
                 raise FileFormatError(self.folder / MANIFEST, "patterns.sha256", f"does not match {path}")
-            return read_patterns(path, rig.num_leds)
+            p = read_patterns(path, rig.num_leds)
+            if p.shape[0] != self.num_images:
+                raise FileFormatError(path, "values", f"holds {p.shape[0]} patterns but {MANIFEST} has "
+                                      f"num_images = {self.num_images}")
+            return p
         leds = self.manifest["olat"]["device_leds"]
+        if max(leds) >= rig.num_leds:
+            raise FileFormatError(self.folder / MANIFEST, "olat.device_leds",
+                                  f"names LED {max(leds)} but the rig has {rig.num_leds} LEDs")
         p = np.zeros((len(leds), rig.num_leds), np.uint8)
         p[np.arange(len(leds)), leds] = self.manifest["olat"]["value"]
         return p

@@ -48,6 +48,7 @@ ALPHA_MIN = 1e-6
 EXTENT_MAX_MM = 1e6  # |x|, |y| of the extent: a kilometre is no sample
 MAX_SIDE = 32768  # texels per side: maps.json's size is checked against this before any read
 FLAGS_LIMIT = 2**32  # flags are uint32 bit sets
+FLOAT_MAX = math.inf  # an upper bound _require narrows to the dtype's largest float: refuses inf
 # The file each field is stored in (load_maps names it in errors).
 FIELD_FILES = {"normal": "normal.exr", "tangent": "tangent.exr", "alpha_x": "alpha.exr",
                "alpha_y": "alpha.exr", "rho_d": "rho_d.exr", "rho_s": "rho_s.exr",
@@ -103,6 +104,7 @@ class SvbrdfMaps:
         """Check every field's shape, dtype and range (docs/maps.md, "Validation").
 
         Errors name ``where`` (or the field's file in ``files``, field -> path) and the field.
+        The range checks also refuse NaN and infinity.
         """
         def at(name: str) -> str:
             return (files or {}).get(name, where)
@@ -120,31 +122,24 @@ class SvbrdfMaps:
         for name, shape in (("normal", (h, w, 3)), ("tangent", (h, w, 3)), ("alpha_x", (h, w)),
                             ("alpha_y", (h, w)), ("rho_d", (h, w, 3)), ("rho_s", (h, w, 3))):
             _check_real(getattr(self, name), shape, at(name), name)
-        _check_unit(self.normal, at("normal"), "normal")
-        _check_unit(self.tangent, at("tangent"), "tangent")
-        _check_perpendicular(self.tangent, self.normal, at("tangent"))
+        squared = {name: _check_unit(getattr(self, name), at(name), name) for name in ("normal", "tangent")}
+        _check_perpendicular(self.tangent, self.normal, squared, at("tangent"))
         for name in ("alpha_x", "alpha_y"):
-            arr = np.asarray(getattr(self, name))
-            _refuse_texels(arr, ~((arr >= ALPHA_MIN) & (arr <= 1)), at(name), name,
-                           f"must be in [{ALPHA_MIN:g}, 1]")
+            _require(getattr(self, name), ALPHA_MIN, 1.0, at(name), name, f"must be in [{ALPHA_MIN:g}, 1]")
         for name in ("rho_d", "rho_s"):
-            arr = np.asarray(getattr(self, name))
-            _refuse_texels(arr, ~((arr >= 0) & (arr <= ALBEDO_MAX)), at(name), name,
-                           f"must be in [0, {ALBEDO_MAX:g}]")
+            _require(getattr(self, name), 0.0, ALBEDO_MAX, at(name), name, f"must be in [0, {ALBEDO_MAX:g}]")
         self._validate_optional(at, (h, w))
 
     def _validate_optional(self, at: Callable[[str], str], shape: tuple[int, int]) -> None:
         if self.residual is not None:
-            residual = np.asarray(self.residual)
-            _check_real(residual, shape, at("residual"), "residual")
-            _refuse_texels(residual, ~(residual >= 0), at("residual"), "residual", "must be >= 0")
+            _check_real(self.residual, shape, at("residual"), "residual")
+            _require(self.residual, 0.0, FLOAT_MAX, at("residual"), "residual", "must be finite and >= 0")
         if self.flags is not None:
             flags = np.asarray(self.flags)
             if flags.dtype.kind not in "iu" or flags.shape != shape:
                 raise FileFormatError(at("flags"), "flags", f"must be integers of shape {shape}, got "
                                       f"{flags.dtype} {flags.shape}")
-            _refuse_texels(flags, (flags < 0) | (flags >= FLAGS_LIMIT), at("flags"), "flags",
-                           "must be uint32 bit sets")
+            _require(flags, 0, FLAGS_LIMIT - 1, at("flags"), "flags", "must be uint32 bit sets")
         if self.mask is not None:
             mask = np.asarray(self.mask)
             if mask.dtype != np.bool_ or mask.shape != shape:
@@ -182,10 +177,22 @@ def _check_real(arr: Any, shape: tuple[int, ...], where: str, name: str) -> None
         raise FileFormatError(where, name, f"has shape {a.shape}, expected {shape}")
     if a.dtype.kind not in "fiu":
         raise FileFormatError(where, name, f"must hold real numbers, got {a.dtype}")
-    _refuse_texels(a, ~np.isfinite(a), where, name, "must be finite (NaN or infinity found)")
 
 
-def _refuse_texels(arr: np.ndarray, bad: np.ndarray, where: str, name: str, problem: str) -> None:
+def _require(values: Any, low: float, high: float, where: str, name: str, problem: str,
+             arr: Any = None) -> None:
+    """Refuse the texels where ``values`` is outside [low, high] or NaN; ``arr`` (default the
+    values) is what the message shows. The common case, all valid, costs two reductions."""
+    values = np.asarray(values)
+    if values.dtype.kind == "f":  # a bound beyond the dtype's range would overflow when cast to it
+        high = min(high, float(np.finfo(values.dtype).max))
+    if np.min(values) >= low and np.max(values) <= high:  # NaN fails both comparisons
+        return
+    bad = ~((values >= low) & (values <= high))
+    _refuse_texels(values if arr is None else arr, bad, where, name, problem)
+
+
+def _refuse_texels(arr: Any, bad: np.ndarray, where: str, name: str, problem: str) -> None:
     """Raise naming how many texels are ``bad`` (per texel, or per channel) and the first one."""
     bad = np.asarray(bad)
     if not bad.any():
@@ -204,28 +211,30 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
-def _vector_lengths(v: np.ndarray) -> np.ndarray:
-    return np.sqrt(_dot(v, v))
+def _check_unit(v: Any, where: str, name: str) -> np.ndarray:
+    """Refuse vectors off unit length by more than UNIT_TOLERANCE (NaN included); returns the
+    squared lengths."""
+    v = np.asarray(v)
+    # A component beyond ±2 (or NaN) is refused anyway; clipping it to 2 keeps the squares
+    # from overflowing. NaN fails the comparison, so the common case costs two reductions.
+    within = max(np.max(v), -np.min(v)) <= 2
+    safe = v if within else np.clip(np.nan_to_num(v, nan=3.0), -2, 2)
+    squared = _dot(safe, safe)
+    _require(squared, (1 - UNIT_TOLERANCE) ** 2, (1 + UNIT_TOLERANCE) ** 2, where, name,
+             f"must be unit vectors (length within {UNIT_TOLERANCE:g} of 1)", arr=v)
+    return squared
 
 
-def _check_unit(v: np.ndarray, where: str, name: str) -> None:
-    # Clipped first: a component beyond ±2 keeps the length >= 2 (refused) and its square
-    # cannot overflow float32.
-    length = _vector_lengths(np.clip(np.asarray(v), -2, 2))
-    _refuse_texels(v, ~(np.abs(length - 1) <= UNIT_TOLERANCE), where, name,
-                   f"must be unit vectors (length within {UNIT_TOLERANCE:g} of 1)")
-
-
-def _check_perpendicular(tangent: np.ndarray, normal: np.ndarray, where: str) -> None:
-    t, n = np.asarray(tangent), np.asarray(normal)  # both already unit within UNIT_TOLERANCE
-    cos = np.abs(_dot(t, n)) / (_vector_lengths(t) * _vector_lengths(n))
-    _refuse_texels(tangent, ~(cos <= PERPENDICULAR_TOLERANCE), where, "tangent",
-                   f"must be perpendicular to the normal (|cos| <= {PERPENDICULAR_TOLERANCE:g})")
+def _check_perpendicular(tangent: Any, normal: Any, squared: dict[str, np.ndarray], where: str) -> None:
+    t, n = np.asarray(tangent), np.asarray(normal)
+    cos = np.abs(_dot(t, n)) / np.sqrt(squared["tangent"] * squared["normal"])
+    _require(cos, 0.0, PERPENDICULAR_TOLERANCE, where, "tangent",
+             f"must be perpendicular to the normal (|cos| <= {PERPENDICULAR_TOLERANCE:g})", arr=tangent)
 
 
 def _unit_length(v: np.ndarray) -> np.ndarray:
     """``v`` (already validated) with texels off unit length by more than rounding scaled to 1."""
-    length = _vector_lengths(v)[..., None]
+    length = np.sqrt(_dot(v, v))[..., None]
     off = np.abs(length - 1) > 1e-6
     return np.where(off, v / length, v).astype(v.dtype) if off.any() else v
 
@@ -345,13 +354,13 @@ def _read_map(folder: Path, name: str, shape: tuple[int, ...], listed: set[str] 
 
 
 def _flags_from_exr(values: np.ndarray, path: Path) -> np.ndarray:
-    ok = np.isfinite(values) & (values >= 0) & (values < FLAGS_LIMIT) & (values == np.round(values))
-    _refuse_texels(values, ~ok, str(path), "flags", "must be integers in 0..2^32-1")
+    _require(values, 0, FLAGS_LIMIT - 1, str(path), "flags", "must be integers in 0..2^32-1")
+    _refuse_texels(values, values != np.round(values), str(path), "flags", "must be integers in 0..2^32-1")
     return values.astype(np.uint32)
 
 
 def _mask_from_exr(values: np.ndarray, path: Path) -> np.ndarray:
-    _refuse_texels(values, ~((values == 0) | (values == 1)), str(path), "mask", "must be 0 or 1")
+    _refuse_texels(values, (values != 0) & (values != 1), str(path), "mask", "must be 0 or 1")
     return values > 0.5
 
 

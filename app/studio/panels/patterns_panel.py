@@ -28,7 +28,7 @@ from widgets.pattern_gallery import PatternGallery
 
 log = logging.getLogger("lumistage.studio.patterns")
 
-SHIPPED = ("mini-16", "mini-16-pca")
+SHIPPED = ("mini-16", "mini-16-pca", "kang2018-32", "kang2018-32-pca")  # resources/models/
 
 
 def load_models(_token, name: str, rig):
@@ -76,7 +76,8 @@ def model_name_of_folder(folder: Path) -> str:
 class PatternsPanel(Panel):
     step = Step.PATTERNS
     title = "3. Patterns"
-    help_text = ("Load the lighting patterns: the shipped model <b>mini-16</b> fits the mini rig. "
+    help_text = ("Load the lighting patterns: the shipped model <b>mini-16</b> fits the mini rig, "
+                 "<b>kang2018-32</b> the paper's 10,240-LED kang2018 rig. "
                  "Or train a new model for this rig (the curve shows L_auto falling). Then "
                  "<b>Upload to device</b>: every pattern is written to the controller and read back.")
 
