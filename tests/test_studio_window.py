@@ -143,7 +143,9 @@ def test_settings_remember_rig_device_and_recent_sessions(tmp_path):
         again.set("no_such_key", 1)
 
 
-def test_capture_cancel_then_resume_keeps_the_photographs(window, qtbot, tmp_path):
+def test_capture_cancel_then_resume_keeps_the_photographs(window, qtbot, tmp_path, monkeypatch):
+    from pipeline.acquisition.session import Session
+
     w = window
     w.panels[Step.PATTERNS].load("mini-16")
     qtbot.waitUntil(lambda: w.state.model is not None and not w.pool.busy(), timeout=20_000)
@@ -151,18 +153,22 @@ def test_capture_cancel_then_resume_keeps_the_photographs(window, qtbot, tmp_pat
     folder = tmp_path / "sessions" / "cancel-resume"
     cap.set_session_folder(folder)
     cap.binning.setValue(8)
-    seen = []
+    record_image = Session.record_image
 
-    def on_event(event) -> None:
-        seen.append(event)
-        if getattr(event, "stage", "") == "image" and len(cap.session.completed()) >= 3 and cap.worker:
-            cap.cancel()
+    def record_then_cancel(self, *args, **kwargs):
+        # Cancel from the capture's own thread once 3 images are on disk: the GUI thread's
+        # queued events can arrive after a fast capture has already finished.
+        rec = record_image(self, *args, **kwargs)
+        if len(self.completed()) >= 3 and cap.worker is not None:
+            cap.worker.cancel()
+        return rec
 
+    monkeypatch.setattr(Session, "record_image", record_then_cancel)
     assert cap.start_button.isEnabled()
     cap.start_button.click()
     qtbot.waitUntil(lambda: cap.worker is not None, timeout=30_000)
-    cap.worker.signals.yielded.connect(on_event)
     qtbot.waitUntil(lambda: cap.worker is None, timeout=60_000)
+    monkeypatch.undo()
     state, note = w.state.steps[Step.CAPTURE]
     assert state == StepState.ATTENTION and "Resume" in note
     from pipeline.acquisition.session import Session
