@@ -18,12 +18,14 @@ import contextlib
 import errno
 import hashlib
 import json
+import math
 import os
 import re
 import shutil
 import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator
+from numbers import Integral, Real
 from pathlib import Path
 from typing import Any
 
@@ -177,6 +179,39 @@ def write_errors_named(default: str | Path, moves: dict[Path, Path] | None = Non
                 shown = dst / shown.relative_to(src)
                 break
         raise write_error(shown, exc, then) from None
+
+
+# ---- checks of parsed JSON documents ------------------------------------------------------
+
+def non_finite_field(doc: Any, where: str = "") -> str | None:
+    """The field path (``a.b[2]``) of a NaN or infinite number in a parsed JSON document, or
+    None. Python's json reads ``NaN`` and ``Infinity`` without complaint."""
+    try:
+        json.dumps(doc, allow_nan=False)  # the quick check (C speed); the walk below names the field
+        return None
+    except (ValueError, TypeError):  # NaN or Infinity, or a value json cannot write (numpy): walk
+        pass
+    stack = [(where, doc)]
+    while stack:  # iterative: a deeply nested file must not overflow the call stack
+        path, value = stack.pop()
+        if isinstance(value, Real) and not isinstance(value, Integral) and not math.isfinite(value):
+            return path or "(document)"
+        if isinstance(value, dict):
+            stack.extend((f"{path}.{k}".lstrip("."), v) for k, v in reversed(value.items()))
+        elif isinstance(value, list | tuple):
+            stack.extend((f"{path}[{i}]", v) for i, v in reversed(list(enumerate(value))))
+    return None
+
+
+def short_repr(value: Any) -> str:
+    """``repr`` cut to one short line for an error message: a damaged file may hold a huge
+    number or list."""
+    try:
+        text = repr(value)
+    except ValueError:  # an integer beyond Python's digit limit for str()
+        return "a huge integer"
+    return text if len(text) <= 40 else text[:37] + "..."
+
 
 
 # ---- writers: their processes, their temporary files ---------------------------------------------

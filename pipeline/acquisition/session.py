@@ -37,6 +37,9 @@ from pipeline.fileio import (
     atomic_write_json,
     atomic_write_text,
     field,
+    non_finite_field,
+    process_alive,
+    process_start_time,
     read_json,
     sha256_file,
     utc_now,
@@ -210,20 +213,9 @@ def _sha256(obj: Any, manifest: Path, where: str, key: str) -> str:
 
 def _check_finite(doc: Any, manifest: Path) -> None:
     """No NaN or Infinity anywhere in the manifest (Python's json reads both)."""
-    try:
-        json.dumps(doc, allow_nan=False)  # the quick check (C speed); the walk below names the field
-        return
-    except ValueError:
-        pass
-    stack: list[tuple[str, Any]] = [("", doc)]
-    while stack:
-        where, value = stack.pop()
-        if isinstance(value, float) and not math.isfinite(value):
-            raise FileFormatError(manifest, where or "(document)", f"must be a finite number, got {value!r}")
-        if isinstance(value, dict):
-            stack.extend((f"{where}.{k}" if where else str(k), v) for k, v in value.items())
-        elif isinstance(value, list):
-            stack.extend((f"{where}[{i}]", v) for i, v in enumerate(value))
+    bad = non_finite_field(doc)
+    if bad is not None:
+        raise FileFormatError(manifest, bad, "must be a finite number (NaN or Infinity found)")
 
 
 def _check_records(images: list[Any], manifest: Path, n: int) -> None:
@@ -634,10 +626,10 @@ class Session:
         path = self.folder / LOCK
         if path.exists():
             pid, started = _read_lock(path)
-            if pid and pid != os.getpid() and _owner_alive(pid, started):
+            if pid and pid != os.getpid() and process_alive(pid, started):
                 raise LumistageError(f"{self.folder}: capture process {pid} is still writing this session")
         me = os.getpid()
-        atomic_write_text(path, f"{me} {_start_time(me) or ''}".strip() + "\n")
+        atomic_write_text(path, f"{me} {process_start_time(me) or ''}".strip() + "\n")
 
     def release_lock(self) -> None:
         (self.folder / LOCK).unlink(missing_ok=True)
@@ -650,36 +642,3 @@ def _read_lock(path: Path) -> tuple[int, str | None]:
         return int(fields[0]), (fields[1] if len(fields) > 1 else None)
     except (OSError, ValueError, IndexError):
         return 0, None
-
-
-def _proc_stat(pid: int) -> list[str] | None:
-    """The fields of /proc/PID/stat after the command name (field 3 onwards), or None without /proc."""
-    try:  # the name, in parentheses, may itself hold spaces and parentheses
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return None
-
-
-def _start_time(pid: int) -> str | None:
-    """When process ``pid`` started (clock ticks after boot, /proc/PID/stat field 22), where known."""
-    stat = _proc_stat(pid)
-    return stat[19] if stat and len(stat) > 19 else None
-
-
-def _owner_alive(pid: int, started: str | None) -> bool:
-    """Whether the process that wrote a lock still runs: same pid and, when recorded, same start time."""
-    if not _pid_alive(pid):
-        return False
-    now = _start_time(pid)
-    return started is None or now is None or now == started
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except (ProcessLookupError, OverflowError):  # no such process, or no such pid at all
-        return False
-    except PermissionError:
-        return True
-    stat = _proc_stat(pid)
-    return stat is None or "Z" not in stat[0]  # a zombie (killed, not yet reaped) is not alive

@@ -22,7 +22,7 @@ from pipeline.fileio import atomic_write_json
 from pipeline.ldae.config import TrainConfig
 from pipeline.ldae.loss import total_loss
 from pipeline.ldae.model import WIDTH_PRESETS, parameter_count
-from pipeline.ldae.train import _make_optimizer, build_net, recalibrate_batch_norm, validation_l_auto
+from pipeline.ldae.train import build_net, make_optimizer, recalibrate_batch_norm, validation_l_auto
 from pipeline.physics.rig import Rig, load_rig
 from pipeline.physics.synthesis import LumitexelStream, fixed_set
 
@@ -38,7 +38,7 @@ def sweep_preset(rig: Rig, preset: str, num_patterns: int, budget_s: float, held
                          hidden_widths=list(WIDTH_PRESETS[preset]), bn_samples=bn_samples,
                          mean_samples=10_000, device="cpu")
     net = build_net(rig, config, torch.device("cpu"))
-    optimizer = _make_optimizer(net, config)
+    optimizer = make_optimizer(net, config)
     stream = LumitexelStream(rig, config.batch_size, seed=config.seed, distribution=config.distribution)
     noise_gen = torch.Generator().manual_seed(config.seed + 3)
     curve: list[dict[str, Any]] = []

@@ -25,7 +25,13 @@ import numpy as np
 import torch
 
 from pipeline.errors import FileFormatError, LumistageError
-from pipeline.fileio import atomic_write_bytes, atomic_write_json, load_json_object
+from pipeline.fileio import (
+    atomic_write_bytes,
+    atomic_write_json,
+    load_json_object,
+    non_finite_field,
+    short_repr,
+)
 from pipeline.ldae.model import (
     LEAKY_SLOPE,
     NUM_LAYERS,
@@ -34,7 +40,7 @@ from pipeline.ldae.model import (
     default_hidden_widths,
     quantize_uint8,
 )
-from pipeline.physics.rig import MAX_LEDS, Rig, non_finite_field, short_repr
+from pipeline.physics.rig import MAX_LEDS, Rig
 from pipeline.resources import resource_path
 
 MODEL_FORMAT = "lumistage-ldae-model"

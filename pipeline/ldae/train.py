@@ -150,7 +150,7 @@ def validation_l_auto(net: LdaeNet, data: torch.Tensor, quantize: bool, batch: i
     return total / data.shape[0]
 
 
-def _make_optimizer(net: LdaeNet, config: TrainConfig) -> RmsProp:
+def make_optimizer(net: LdaeNet, config: TrainConfig) -> RmsProp:
     params = [p for p in net.parameters() if p.requires_grad]
     return RmsProp(params, lr=config.lr, alpha=config.rms_decay, eps=config.rms_eps,
                    momentum=config.momentum)
@@ -213,7 +213,7 @@ def train(
     net = build_net(rig, config, device)
     if config.encoder == "pca":
         net.patterns.requires_grad_(False)
-    optimizer = _make_optimizer(net, config)
+    optimizer = make_optimizer(net, config)
     stream = LumitexelStream(rig, config.batch_size, seed=config.seed, device=device,
                              distribution=config.distribution)
     noise_gen = torch.Generator().manual_seed(config.seed + 3)

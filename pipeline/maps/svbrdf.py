@@ -30,8 +30,7 @@ import numpy as np
 
 from pipeline.errors import FileFormatError, LumistageError
 from pipeline.exr import read_exr, read_exr_attributes, write_exr
-from pipeline.fileio import atomic_write_text, read_json
-from pipeline.physics.rig import non_finite_field, short_repr
+from pipeline.fileio import atomic_write_text, non_finite_field, read_json, short_repr
 
 MAPS_FORMAT = "lumistage-maps"
 MAPS_VERSION = 1

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import FileFormatError, LumistageError
-from pipeline.fileio import load_json_object
+from pipeline.fileio import load_json_object, non_finite_field, short_repr
 from pipeline.resources import resource_path
 
 RIG_FORMAT = "lumistage-rig"
@@ -31,31 +31,6 @@ MAX_IMAGE_SIDE = 65_536  # px; refuses absurd camera sizes before any image is a
 # Every number of a rig file is at most this in magnitude (mm, power, pixels): far beyond
 # any lightstage, yet small enough that LED positions and lumitexels stay finite.
 MAX_MAGNITUDE = 1e12
-
-
-def non_finite_field(doc: Any, where: str = "") -> str | None:
-    """The field path (``a.b[2]``) of a NaN or infinite number in a parsed JSON document, or
-    None. Python's json reads ``NaN`` and ``Infinity`` without complaint."""
-    stack = [(where, doc)]
-    while stack:  # iterative: a deeply nested file must not overflow the call stack
-        path, value = stack.pop()
-        if isinstance(value, float | np.floating) and not math.isfinite(value):
-            return path or "(document)"
-        if isinstance(value, dict):
-            stack.extend((f"{path}.{k}".lstrip("."), v) for k, v in reversed(value.items()))
-        elif isinstance(value, list | tuple):
-            stack.extend((f"{path}[{i}]", v) for i, v in reversed(list(enumerate(value))))
-    return None
-
-
-def short_repr(value: Any) -> str:
-    """``repr`` cut to one short line for an error message: a damaged file may hold a huge
-    number or list."""
-    try:
-        text = repr(value)
-    except ValueError:  # an integer beyond Python's digit limit for str()
-        return "a huge integer"
-    return text if len(text) <= 40 else text[:37] + "..."
 
 
 @dataclass(frozen=True)
