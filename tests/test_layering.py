@@ -21,3 +21,16 @@ def test_every_product_module_is_under_the_no_measurement_contract() -> None:
     assert top >= MEASUREMENT
     missing = top - MEASUREMENT - set(contract["source_modules"])
     assert not missing, f"add {sorted(missing)} to the contract's source_modules in pyproject.toml"
+
+
+def test_the_camera_interface_imports_no_backend() -> None:
+    """camera.py is the interface the backends import; importing it loads neither backend
+    (the lazy re-exports that made an import cycle are gone)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, pipeline.acquisition.camera as c; "
+            "print(sorted(m for m in sys.modules if m.endswith(('opencv_camera', 'virtual_camera'))), "
+            "hasattr(c, 'VirtualCamera'))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[] False"
