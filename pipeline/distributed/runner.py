@@ -62,8 +62,13 @@ class SpecPlugin(WorkerPlugin):
         self.run_id, self.spec, self.device = run_id, spec, device
 
     def setup(self, worker: Any = None) -> None:
+        from pipeline.allocator import keep_freed_memory
         from pipeline.reconstruct import resolve_device
 
+        # as the lumistage command does for itself: a worker process (a Dask nanny even sets
+        # MALLOC_TRIM_THRESHOLD_=64 KiB) otherwise page-faults every large temporary afresh,
+        # which made each chunk 1.5-1.7x slower there than in a single process (docs/distributed.md)
+        keep_freed_memory()
         _SPECS[self.run_id] = self.spec.to(resolve_device(self.device))
 
     def teardown(self, worker: Any = None) -> None:
