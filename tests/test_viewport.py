@@ -174,6 +174,70 @@ def test_filmic_rolls_highlights_off_and_linear_clips():
         tone_curve(x, "reinhard")
 
 
+def _settled(qtbot, view):
+    """The widget's picture once its banded frame is whole (a paint starts it)."""
+    view.grab()
+    qtbot.waitUntil(view.is_frame_current, timeout=10000)
+    return view.grab().toImage()
+
+
+@pytest.mark.parametrize("surface", ["flat", "sphere", "cloth"])
+def test_a_frame_drawn_in_bands_is_the_whole_frame(gl, maps, surface):
+    from widgets.banded_render import BandedFrame
+    from widgets.gl_renderer import OrbitCamera
+
+    gl.set_maps(maps)
+    gl.set_light(PointLight((20.0, -30.0, 150.0)))
+    gl.set_surface(surface, None)
+    camera = OrbitCamera()
+    try:
+        whole = gl.render_view_image((160, 123), camera, 0.5)
+        for bands in (1, 3, 7):
+            frame = BandedFrame(gl, (160, 123), camera, 0.5, "filmic", bands)
+            steps = 1
+            while not frame.step():
+                steps += 1
+            assert steps == bands
+            np.testing.assert_array_equal(frame.image(), whole)
+    finally:
+        gl.set_surface("flat", None)
+
+
+def test_bands_follow_the_last_frames_cost():
+    from widgets.banded_render import BAND_BUDGET_S, MAX_BANDS, bands_for
+
+    assert bands_for(None, 600) == 8
+    assert bands_for(0.5 * BAND_BUDGET_S, 600) == 1
+    assert bands_for(10.5 * BAND_BUDGET_S, 600) == 11
+    assert bands_for(100.0, 600) == MAX_BANDS
+    assert bands_for(100.0, 3) == 3  # never more bands than rows
+
+
+def test_image_viewport_draws_between_events_and_keeps_the_last_frame(qtbot, maps):
+    """A new frame is drawn a band per turn of the event loop; the old one stays meanwhile, and a
+    change in the middle of a frame starts the frame of the new view."""
+    from widgets.relight_view import RelightImageView
+
+    view = RelightImageView()
+    qtbot.addWidget(view)
+    view.resize(200, 150)
+    view.show()
+    view.set_maps(maps)
+    first = _settled(qtbot, view)
+    view._frame_seconds = 1.0  # pretend a slow GL: the next frame needs many bands
+    view.set_exposure(-2.0)
+    view.grab()  # the paint starts the frame: one band at most is drawn before it returns
+    assert view._pending is not None and len(view._pending.rows) > 4
+    assert not view.is_frame_current()
+    assert view.grab().toImage() == first  # the last whole frame is still what is painted
+    qtbot.wait(1)
+    view.set_exposure(-4.0)  # mid-frame
+    qtbot.waitUntil(view.is_frame_current, timeout=10000)
+    assert view._frame_key == view._key()
+    darker = view.grab().toImage()
+    assert darker != first
+
+
 def test_image_viewport_renders_without_qt_gl(qtbot, maps):
     """On Qt's offscreen platform the studio's viewport is drawn through EGL: not blank."""
     from PySide6.QtGui import QGuiApplication, QImage
@@ -189,7 +253,7 @@ def test_image_viewport_renders_without_qt_gl(qtbot, maps):
     view.set_maps(maps)
     view.set_view((0.0, -200.0, 200.0))
     view.set_point_light((0.0, 0.0, 150.0))
-    img = view.grab().toImage().convertToFormat(QImage.Format.Format_RGB888)
+    img = _settled(qtbot, view).convertToFormat(QImage.Format.Format_RGB888)
     arr = np.frombuffer(img.constBits(), np.uint8).reshape(img.height(), img.bytesPerLine())
     arr = arr[:, :img.width() * 3].reshape(img.height(), img.width(), 3).astype(float)
     assert arr[100:140, 140:180].mean() > arr[:5, :5].mean() + 20  # the lit plane, not the background
@@ -197,7 +261,7 @@ def test_image_viewport_renders_without_qt_gl(qtbot, maps):
     assert marker.sum() > 20  # the light's yellow marker is drawn
     before = arr.copy()
     view.set_exposure(-3.0)
-    img2 = view.grab().toImage().convertToFormat(QImage.Format.Format_RGB888)
+    img2 = _settled(qtbot, view).convertToFormat(QImage.Format.Format_RGB888)
     arr2 = np.frombuffer(img2.constBits(), np.uint8).reshape(img2.height(), img2.bytesPerLine())
     assert arr2[100:140, 140 * 3:180 * 3].mean() < before[100:140, 140:180].mean()  # darker
 

@@ -15,7 +15,7 @@ import dataclasses
 import math
 
 import numpy as np
-from PySide6.QtCore import QPointF, Qt, Signal
+from PySide6.QtCore import QPointF, Qt, QTimer, Signal
 from PySide6.QtGui import QColor, QGuiApplication, QImage, QMouseEvent, QPainter, QPaintEvent, QWheelEvent
 from PySide6.QtOpenGLWidgets import QOpenGLWidget
 from PySide6.QtWidgets import QWidget
@@ -314,58 +314,137 @@ def headless_renderer() -> RelightRenderer:
 
 class RelightImageView(_RelightControls, QWidget):
     """The same viewport without Qt's GL: each frame is rendered by ``RelightRenderer`` in a
-    standalone (EGL) context into an image and painted, so Qt's offscreen platform shows it too."""
+    standalone (EGL) context into an image and painted, so Qt's offscreen platform shows it too.
+
+    Software GL takes up to a few hundred ms a frame, so a new frame is drawn a band at a time
+    (widgets.banded_render), one band per turn of the event loop, and the last complete frame
+    stays on screen until the new one is whole: the GUI never waits for the viewport."""
 
     light_moved = Signal(float, float, float)
     view_changed = Signal(float, float, float)
     gl_error = Signal(str)
     environment_dropped = Signal(str)
+    frame_ready = Signal()
 
     def __init__(self, parent=None) -> None:
         QWidget.__init__(self, parent)
         self._init_relight()
         self._frame: QImage | None = None
         self._frame_key: tuple | None = None
+        self._pending = None  # the BandedFrame being drawn
+        self._pending_key: tuple | None = None
+        self._frame_seconds: float | None = None  # the last whole frame's draw time
         self._failed = ""
+        self._band_timer = QTimer(self)
+        self._band_timer.setSingleShot(True)
+        self._band_timer.setInterval(0)
+        self._band_timer.timeout.connect(self._draw_band)
 
-    def _render_frame(self) -> QImage | None:
+    def _frame_size(self) -> tuple[int, int]:
         ratio = self.devicePixelRatioF()
-        size = (max(1, round(self.width() * ratio)), max(1, round(self.height() * ratio)))
-        key = (size, id(self._maps), self._light, dataclasses.astuple(self._camera), self._exposure,
-               self._tone, id(self._environment), self._light_enabled, self._surface)
-        if self._frame is not None and key == self._frame_key:
-            return self._frame
+        return max(1, round(self.width() * ratio)), max(1, round(self.height() * ratio))
+
+    def _key(self) -> tuple:
+        return (self._frame_size(), id(self._maps), self._light, dataclasses.astuple(self._camera),
+                self._exposure, self._tone, id(self._environment), self._light_enabled, self._surface)
+
+    def _prepared_renderer(self) -> RelightRenderer:
+        """The shared headless renderer set to this view's state (other views may use it too)."""
+        renderer = headless_renderer()
+        if renderer.maps is not self._maps:
+            renderer.set_maps(self._maps)
+        renderer.set_light(self._light)
+        renderer.set_environment(self._environment)
+        renderer.light_enabled = self._light_enabled
+        if (renderer.surface, renderer.tile_mm) != self._surface:
+            renderer.set_surface(*self._surface)
+        return renderer
+
+    def _gl_failed(self, exc: Exception) -> None:
+        if not self._failed:  # no EGL either: say so once, paint the message
+            self._failed = f"the relight viewport needs OpenGL 3.3 (EGL here): {exc}"
+            self.gl_error.emit(self._failed)
+        self._drop_pending()
+
+    def _drop_pending(self) -> None:
+        if self._pending is not None:
+            self._pending.release()
+        self._pending, self._pending_key = None, None
+        self._band_timer.stop()
+
+    def _start_frame(self, key: tuple) -> None:
+        from widgets.banded_render import BandedFrame, bands_for
+
+        self._drop_pending()
+        size = self._frame_size()
         try:
-            renderer = headless_renderer()
-            if renderer.maps is not self._maps:
-                renderer.set_maps(self._maps)
-            renderer.set_light(self._light)
-            renderer.set_environment(self._environment)
-            renderer.light_enabled = self._light_enabled
-            if (renderer.surface, renderer.tile_mm) != self._surface:
-                renderer.set_surface(*self._surface)
-            rgb = renderer.render_view_image(size, self._camera, self._exposure, tone=self._tone)
-        except Exception as exc:  # no EGL either: say so once, paint the message
-            if not self._failed:
-                self._failed = f"the relight viewport needs OpenGL 3.3 (EGL here): {exc}"
-                self.gl_error.emit(self._failed)
-            return None
+            self._pending = BandedFrame(self._prepared_renderer(), size, self._camera, self._exposure,
+                                        self._tone, bands_for(self._frame_seconds, size[1]))
+        except Exception as exc:
+            self._gl_failed(exc)
+            return
+        self._pending_key = key
+        self._band_timer.start()
+
+    def _draw_band(self) -> None:
+        frame = self._pending
+        if frame is None:
+            return
+        if self._key() != self._pending_key:  # the view changed meanwhile: draw the new one
+            self._start_frame(self._key())
+            return
+        try:
+            self._prepared_renderer()
+            done = frame.step()
+        except Exception as exc:
+            self._gl_failed(exc)
+            return
+        if not done:
+            self._band_timer.start()
+            return
+        self._show(frame.image(), self._pending_key, frame.seconds)
+        self._pending, self._pending_key = None, None
+        self.update()
+        self.frame_ready.emit()
+
+    def _show(self, rgb: np.ndarray, key: tuple, seconds: float) -> None:
         from widgets._qimage import rgb_to_qimage
 
-        self._frame, self._frame_key = rgb_to_qimage(rgb), key
-        self._frame.setDevicePixelRatio(ratio)
-        return self._frame
+        self._frame, self._frame_key, self._frame_seconds = rgb_to_qimage(rgb), key, seconds
+        self._frame.setDevicePixelRatio(self.devicePixelRatioF())
+
+    def is_frame_current(self) -> bool:
+        """The picture on screen is the view as it is now (no frame still being drawn)."""
+        return self._maps is None or bool(self._failed) or self._frame_key == self._key()
 
     def grab_image(self) -> QImage:
-        frame = self._render_frame() if self._maps is not None else None
-        return frame if frame is not None else self.grab().toImage()
+        """The current view's frame, drawn now if it is not on screen yet."""
+        if self._maps is None:
+            return self.grab().toImage()
+        key = self._key()
+        if self._frame_key != key:
+            from widgets.banded_render import BandedFrame
+
+            self._drop_pending()
+            try:
+                frame = BandedFrame(self._prepared_renderer(), self._frame_size(), self._camera,
+                                    self._exposure, self._tone, 1)
+                self._show(frame.run(), key, frame.seconds)
+            except Exception as exc:
+                self._gl_failed(exc)
+                return self.grab().toImage()
+        return self._frame  # type: ignore[return-value]
 
     def paintEvent(self, _event: QPaintEvent) -> None:
+        if self._maps is not None and not self._failed:
+            key = self._key()
+            if key != self._frame_key and key != self._pending_key:
+                self._start_frame(key)
         p = QPainter(self)
         p.fillRect(self.rect(), QColor(31, 31, 33))
-        frame = self._render_frame() if self._maps is not None else None
-        if frame is not None:
-            p.drawImage(0, 0, frame)
+        if self._maps is not None and self._frame is not None and not self._failed:
+            # the last whole frame, stretched to the widget while a resized one is drawn
+            p.drawImage(self.rect(), self._frame)
         elif self._failed:
             p.setPen(QColor(220, 220, 220))
             p.drawText(self.rect().adjusted(8, 8, -8, -8),

@@ -8,6 +8,7 @@ Bottom: the log panel. The window owns the worker pool and waits for it on quit.
 from __future__ import annotations
 
 import html
+import importlib
 import logging
 from pathlib import Path
 
@@ -48,14 +49,35 @@ LOGGERS = ("lumistage", "pipeline")  # the studio's and the pipeline's loggers
 # numba's caches), so doing it while the window is up stalled the GUI thread for 0.3-1 s at a
 # time (docs/studio.md), and doing it during the first capture or reconstruction would hold the
 # interpreter (and its import lock) while the user watches a progress bar.
-WARM_UP_MODULES = ("torch", "pipeline.physics.lumitexel", "pipeline.ldae.modelio",
-                   "pipeline.acquisition.capture", "pipeline.acquisition.virtual_camera",
-                   "pipeline.reconstruct", "pipeline.maps.render", "pipeline.maps.metrics", "pipeline.export")
+# The list is what a self-test run imported after its window opened (each an extension module's
+# load, or scipy's and numba's registries, holding the GIL for tens of ms): the device client
+# and virtual rig, calibration, the fitter's scipy parts, the model's weights reader, EXR.
+WARM_UP_MODULES = ("torch", "scipy.linalg", "scipy.optimize", "scipy.ndimage", "OpenEXR",
+                   "safetensors.torch", "pipeline.physics.lumitexel", "pipeline.ldae.modelio",
+                   "pipeline.device.client", "pipeline.device.virtual", "pipeline.calibration.charuco",
+                   "pipeline.physics.colorchecker", "pipeline.acquisition.capture",
+                   "pipeline.acquisition.virtual_camera", "pipeline.acquisition.genicam_camera",
+                   "pipeline.reconstruct", "pipeline.fit.confidence", "pipeline.validation.report",
+                   "pipeline.maps.render", "pipeline.maps.metrics", "pipeline.maps.colormaps",
+                   "pipeline.export", "pipeline.export.gltf")
+FIT_KERNELS = "pipeline.fit.warmup"  # numba's compiled kernels: loading them from the cache is C work too
+
+
+_kernels_warm = False
+
+
+def _warm_fit_kernels() -> None:
+    """Once a process: later calls would only fit the warm-up's points again."""
+    global _kernels_warm
+    from app.studio.parts import has_part
+
+    if not _kernels_warm and has_part(FIT_KERNELS):
+        importlib.import_module(FIT_KERNELS).warm_up()
+        _kernels_warm = True
 
 
 def warm_up(token) -> list[str]:
     """Worker job: import the heavy pipeline modules; returns those this build lacks."""
-    import importlib
 
     from app.studio.parts import has_part
 
@@ -66,6 +88,8 @@ def warm_up(token) -> list[str]:
             importlib.import_module(name)
         else:
             missing.append(name)
+    token.checkpoint()
+    _warm_fit_kernels()
     return missing
 
 
@@ -81,6 +105,9 @@ def preload(say=None) -> None:
             if say is not None:
                 say(f"loading {name}…")
             importlib.import_module(name)
+    if say is not None:
+        say("loading the fitting kernels…")
+    _warm_fit_kernels()
 
 
 def maps_name(folder: Path) -> str:

@@ -12,10 +12,11 @@ what failed (a missing pipeline part is named) and exits 1.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from PySide6.QtCore import QElapsedTimer, QEventLoop, QTimer
@@ -35,6 +36,9 @@ class Heartbeat:
 
     It also keeps the GUI thread's own CPU time between ticks (``busy_ms``): a long gap with
     little CPU means the thread waited (other processes, the GIL), not that it worked.
+    ``activity`` names what the click-through is doing, so the longest stall says where it was;
+    the click-through's own measuring (grabbing screenshots, font metrics) runs ``paused``:
+    a technician's window never does that work.
     """
 
     def __init__(self, interval_ms: int = 10) -> None:
@@ -47,6 +51,8 @@ class Heartbeat:
         self.worst_ms = 0
         self.worst_busy_ms = 0
         self.interval = interval_ms
+        self.activity = "starting"
+        self.worst_where = ""
 
     def start(self) -> None:
         self.clock.start()
@@ -54,14 +60,33 @@ class Heartbeat:
         self.last_cpu = time.thread_time()
         self.worst_ms = 0
         self.worst_busy_ms = 0
+        self.worst_where = ""
         self.timer.start()
 
     def _tick(self) -> None:
         now = self.clock.elapsed()
         cpu = time.thread_time()
-        self.worst_ms = max(self.worst_ms, now - self.last - self.interval)
+        stall = now - self.last - self.interval
+        if stall > self.worst_ms:
+            self.worst_ms, self.worst_where = stall, self.activity
         self.worst_busy_ms = max(self.worst_busy_ms, round((cpu - self.last_cpu) * 1000))
         self.last, self.last_cpu = now, cpu
+
+    @contextlib.contextmanager
+    def doing(self, activity: str) -> Iterator[None]:
+        before, self.activity = self.activity, activity
+        try:
+            yield
+        finally:
+            self.activity = before
+
+    @contextlib.contextmanager
+    def paused(self) -> Iterator[None]:
+        """The gap while the body runs is not a stall of the studio (the harness's own work)."""
+        try:
+            yield
+        finally:
+            self.last, self.last_cpu = self.clock.elapsed(), time.thread_time()
 
     def stop(self) -> int:
         self.timer.stop()
@@ -92,11 +117,13 @@ class ClickThrough:
         self.shot = 0
 
     def screenshot(self, step: Step, suffix: str = "") -> Path:
-        self.w.show_step(step)
-        pump(300)
+        with self.heart.doing(f"showing the {step.value} step{suffix}"):
+            self.w.show_step(step)
+            pump(300)
         self.shot += 1
         path = self.out / f"{self.shot:02d}-{step.value.lower()}{suffix}.png"
-        self.w.grab().save(str(path))
+        with self.heart.paused():
+            self.w.grab().save(str(path))
         return path
 
     def click(self, button) -> Callable[[], None]:
@@ -116,17 +143,20 @@ class ClickThrough:
 
         size = QSize(width, height)
         before = self.w.size()
+        self.heart.activity = f"resizing the window to {width} x {height}, every step shown"
         self.w.resize(size)
         problems: list[str] = []
         for step in STEPS:
             self.w.show_step(step)
             pump(100)
-            problems += window_problems(self.w, size) + text_problems(self.w, step.value)
-            if step in (Step.CAPTURE, Step.PREVIEW):
-                self.shot += 1
-                name = f"{self.shot:02d}-{step.value.lower()}-{width}x{height}.png"
-                self.w.grab().save(str(self.out / name))
+            with self.heart.paused():
+                problems += window_problems(self.w, size) + text_problems(self.w, step.value)
+                if step in (Step.CAPTURE, Step.PREVIEW):
+                    self.shot += 1
+                    name = f"{self.shot:02d}-{step.value.lower()}-{width}x{height}.png"
+                    self.w.grab().save(str(self.out / name))
         self.w.resize(before)
+        self.heart.activity = "the click-through"
         name = f"layout at {width} x {height}"
         problems = list(dict.fromkeys(problems))  # the same window problem in every step once
         ok = not problems
@@ -148,14 +178,17 @@ class ClickThrough:
             return False
         spreads = []
         for what, env, surface in (("-environment", 2, 0), ("-sphere", 1, 1), ("-cloth", 1, 2)):
-            pre.env_combo.setCurrentIndex(env)
-            pre.surface.setCurrentIndex(surface)
+            with self.heart.doing(f"choosing the preview's {what[1:]}"):
+                pre.env_combo.setCurrentIndex(env)
+                pre.surface.setCurrentIndex(surface)
             self.screenshot(Step.PREVIEW, what)
-            img = view.grab_image().convertToFormat(view.grab_image().Format.Format_RGB888)
-            arr = np.frombuffer(img.constBits(), np.uint8).reshape(img.height(), img.bytesPerLine())
-            spreads.append(float(arr[:, :img.width() * 3].std()))
-        pre.env_combo.setCurrentIndex(0)
-        pre.surface.setCurrentIndex(0)
+            with self.heart.paused():
+                img = view.grab_image().convertToFormat(view.grab_image().Format.Format_RGB888)
+                arr = np.frombuffer(img.constBits(), np.uint8).reshape(img.height(), img.bytesPerLine())
+                spreads.append(float(arr[:, :img.width() * 3].std()))
+        with self.heart.doing("choosing the preview's point light on the flat sample"):
+            pre.env_combo.setCurrentIndex(0)
+            pre.surface.setCurrentIndex(0)
         ok = min(spreads) > 5.0  # a blank viewport is one colour
         why = (f"{type(view).__name__}: picture spread {', '.join(f'{s:.0f}' for s in spreads)} "
                "(environment, sphere, cloth)")
@@ -170,8 +203,9 @@ class ClickThrough:
         pump(200)  # the panel switch and the last screenshot are not part of this step
         errors_before = len(self.w.sink.history)
         t0 = time.monotonic()
-        stall0, busy0 = self.heart.worst_ms, self.heart.worst_busy_ms
+        stall0, busy0, where0 = self.heart.worst_ms, self.heart.worst_busy_ms, self.heart.worst_where
         self.heart.worst_ms = self.heart.worst_busy_ms = 0
+        self.heart.activity = name
         try:
             action()
         except RuntimeError as exc:
@@ -181,6 +215,7 @@ class ClickThrough:
         finished = done or (lambda: self.w.state.step_state(step) in (StepState.DONE, StepState.ATTENTION)
                             and not self.w.pool.busy())
         ok_wait = wait_for(lambda: finished() and not self.w.pool.busy(), timeout_s)
+        self.heart.activity = "the click-through"
         errors = self.w.sink.history[errors_before:]
         state, note = self.w.state.steps[step]
         ok = ok_wait and not errors
@@ -190,7 +225,8 @@ class ClickThrough:
         elif not ok_wait:
             why = f"did not finish within {timeout_s:.0f} s ({state.value}: {note})"
         stall, busy = self.heart.worst_ms, self.heart.worst_busy_ms
-        self.heart.worst_ms = max(stall0, stall)
+        if stall0 > stall:
+            self.heart.worst_ms, self.heart.worst_where = stall0, where0
         self.heart.worst_busy_ms = max(busy0, busy)
         took = (f"[{time.monotonic() - t0:.1f} s; GUI thread: longest stall {stall} ms, "
                 f"longest busy {busy} ms]")
@@ -293,8 +329,9 @@ def run_self_test(out_dir: str, binning: int = 4, all_renders: bool = True) -> i
         window.close()
         app.processEvents()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"GUI thread (heartbeat every {heart.interval} ms): longest stall {worst} ms, longest busy "
-          f"stretch {worst_busy} ms of its own CPU; machine load {load:.1f} on {os.cpu_count()} cores")
+    print(f"GUI thread (heartbeat every {heart.interval} ms): longest stall {worst} ms "
+          f"({heart.worst_where}), longest busy stretch {worst_busy} ms of its own CPU; "
+          f"machine load {load:.1f} on {os.cpu_count()} cores")
     missing = [name for name, ok, _ in ct.results if not ok]
     expected = set(STEP_NAMES)
     skipped = sorted(expected - {name for name, _, _ in ct.results})
