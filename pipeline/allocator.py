@@ -16,6 +16,7 @@ import sys
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 _THRESHOLD = 1 << 30  # 1 GiB: more than any single temporary
+_applied = False
 
 
 def keep_freed_memory() -> bool:
@@ -30,4 +31,11 @@ def keep_freed_memory() -> bool:
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
-    return bool(mallopt(_M_MMAP_THRESHOLD, _THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, _THRESHOLD))
+    global _applied
+    _applied = bool(mallopt(_M_MMAP_THRESHOLD, _THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, _THRESHOLD))
+    return _applied
+
+
+def freed_memory_kept() -> bool:
+    """Whether this process has the thresholds (``keep_freed_memory`` succeeded in it)."""
+    return _applied

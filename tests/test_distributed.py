@@ -82,6 +82,22 @@ def test_distributed_maps_equal_the_single_process_ones(cluster, patterns_sessio
     assert not (out / ".partial").exists()
 
 
+def test_workers_keep_freed_memory_as_the_lumistage_process_does(cluster, patterns_session, tmp_path):
+    """A worker process without the allocator thresholds fitted each chunk 1.5-1.7x slower than
+    the single process (a nanny even starts it with MALLOC_TRIM_THRESHOLD_=64 KiB): the spec
+    plugin applies them on every worker."""
+    import sys
+
+    from pipeline.allocator import freed_memory_kept
+    from pipeline.distributed import DaskRunner
+    from pipeline.reconstruct import reconstruct_session
+
+    reconstruct_session(patterns_session, tmp_path / "maps", chunk_pixels=CHUNK, runner=DaskRunner(cluster))
+    kept = cluster.client.run(freed_memory_kept)
+    assert len(kept) == 2
+    assert all(kept.values()) == sys.platform.startswith("linux"), kept
+
+
 def test_distributed_run_cancelled_then_resumed(cluster, patterns_session, plain_maps, tmp_path):
     """The client saves each returned chunk: a cancelled distributed run resumes, on the cluster
     or here, from the chunks saved, exactly as a single-process one."""

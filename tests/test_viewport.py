@@ -238,6 +238,28 @@ def test_image_viewport_draws_between_events_and_keeps_the_last_frame(qtbot, map
     assert darker != first
 
 
+def test_software_gl_gets_the_banded_image_view(qtbot, monkeypatch):
+    """Under X with a GPU the QOpenGLWidget; with GL on the CPU the view that draws in bands."""
+    import widgets.relight_view as rv
+
+    assert rv.is_software_renderer("llvmpipe (LLVM 15.0.6, 256 bits)")
+    assert rv.is_software_renderer("Mesa X11 Software Rasterizer") and rv.is_software_renderer("softpipe")
+    assert not rv.is_software_renderer("NVIDIA GeForce RTX 4070/PCIe/SSE2")
+    assert not rv.is_software_renderer("AMD Radeon RX 7800 XT (radeonsi, navi32, LLVM 17.0.6)")
+
+    class X11:
+        @staticmethod
+        def platformName() -> str:
+            return "xcb"
+
+    monkeypatch.setattr(rv, "QGuiApplication", X11)
+    for software, kind in ((True, rv.RelightImageView), (False, rv.RelightView)):
+        monkeypatch.setattr(rv, "software_gl", lambda software=software: software)
+        view = rv.make_relight_view()
+        qtbot.addWidget(view)
+        assert type(view) is kind
+
+
 def test_image_viewport_renders_without_qt_gl(qtbot, maps):
     """On Qt's offscreen platform the studio's viewport is drawn through EGL: not blank."""
     from PySide6.QtGui import QGuiApplication, QImage

@@ -452,8 +452,28 @@ class RelightImageView(_RelightControls, QWidget):
         p.end()
 
 
+SOFTWARE_GL = ("llvmpipe", "softpipe", "software rasterizer", "swrast", "swr")
+
+
+def software_gl() -> bool:
+    """The machine's GL renders on the CPU (Mesa's llvmpipe and kin: no GPU driver, Xvfb)."""
+    try:
+        renderer = headless_renderer()
+    except Exception:
+        return False
+    return is_software_renderer(str(renderer.ctx.info.get("GL_RENDERER", "")))
+
+
+def is_software_renderer(gl_renderer: str) -> bool:
+    """``GL_RENDERER`` names a CPU rasterizer."""
+    name = gl_renderer.lower()
+    return any(s in name for s in SOFTWARE_GL)
+
+
 def make_relight_view(parent=None) -> RelightView | RelightImageView:
-    """The GL widget where Qt has OpenGL; the image-rendering one on Qt's offscreen platform."""
-    if QGuiApplication.platformName() == "offscreen":
+    """The GL widget where Qt has OpenGL on a GPU; the image-rendering one on Qt's offscreen
+    platform, and where GL renders on the CPU: a QOpenGLWidget draws its whole frame in the GUI
+    thread (100-400 ms on llvmpipe), the image view a band at a time (the same picture)."""
+    if QGuiApplication.platformName() == "offscreen" or software_gl():
         return RelightImageView(parent)
     return RelightView(parent)
