@@ -167,3 +167,39 @@ def test_colour_maps_are_symmetric_and_bounded():
     assert (c[0] == c[1]).all() and (c[3] == c[4]).all()  # clipped beyond the limit
     assert c[1, 2] > c[1, 0] and c[3, 0] > c[3, 2] and c[2].min() > 240  # blue, red, near-white
     assert [nice_ceiling(v) for v in (0.03, 0.21, 0.24, 0.9, 3.1)] == [0.05, 0.25, 0.25, 1.0, 5.0]
+
+
+def test_batch_validate_ranks_a_library_and_names_the_session_without_maps(validated_session, tmp_path,
+                                                                          capsys):
+    """batch validate over the maps batch reconstruct would have written (OUT_ROOT/<session name>):
+    true maps score high, spoilt ones lower and rank first, a session without maps is named and
+    the others still go on; the command prints the table and exits 1."""
+    from app.cli.main import main
+    from pipeline.batch_validate import REPORT_NAME, batch_validate_steps
+    from pipeline.maps.svbrdf import load_maps, save_maps
+
+    folder = validated_session[0]
+    sessions = {name: Path(shutil.copytree(folder, tmp_path / "sessions" / name))
+                for name in ("true", "spoilt", "unreconstructed")}
+    root = tmp_path / "library"
+    truth = load_maps(folder / "ground_truth")
+    save_maps(truth, root / "true")
+    save_maps(replace(truth, rho_d=truth.rho_d * 0.6), root / "spoilt")
+    order = [sessions["unreconstructed"], sessions["true"], sessions["spoilt"]]
+    results = list(batch_validate_steps(order, root))
+    outcomes = {Path(o.session).name: o for o in results[-1][2]}
+    assert len(results) == 3
+    assert outcomes["unreconstructed"].status == "failed" and "no maps.json" in outcomes["unreconstructed"].error
+    assert outcomes["true"].status == "done" and outcomes["true"].psnr_db_mean > 35
+    assert outcomes["spoilt"].status == "done"
+    assert outcomes["spoilt"].psnr_db_mean < outcomes["true"].psnr_db_mean - 5
+    assert (root / "true" / "validation.json").exists() and (root / "spoilt" / "validation.png").exists()
+    report = json.loads((root / REPORT_NAME).read_text())
+    assert report["format"] == "lumistage-batch-validate-report"
+    assert report["counts"] == {"done": 2, "failed": 1, "not run": 0}
+    assert report["ranking"] == [str(sessions["spoilt"]), str(sessions["true"])]  # worst first
+    capsys.readouterr()
+    code = main(["batch", "validate", *map(str, order), "--out-root", str(root)])
+    captured = capsys.readouterr()
+    assert code == 1 and "1 of 3 sessions failed validation" in captured.err
+    assert "PSNR mean" in captured.out and "spoilt" in captured.out and "no maps.json" in captured.out

@@ -2,7 +2,8 @@
 
 Opens the window with fresh settings (DIR/settings.ini) and sessions under DIR/sessions, then
 presses the same buttons a technician would: connect to the virtual rig, calibrate the camera,
-load the shipped model mini-16 and upload it, preview and capture a small session,
+load the shipped model (mini-16; kang2018-32 with ``--rig kang2018``) and upload it, preview and
+capture a small session,
 reconstruct, preview and compare with the ground truth (the demo's novel lights and view),
 export. After each step it saves a screenshot of the panel (DIR/NN-step.png). A heartbeat
 timer measures the longest stall of the GUI thread all along.
@@ -23,12 +24,20 @@ from PySide6.QtCore import QElapsedTimer, QEventLoop, QTimer
 
 from app.studio.session_state import Step, StepState
 
-STEP_NAMES = ("connect to the virtual rig", "light one LED", "calibrate the camera",
-              "load the shipped model mini-16",
-              "upload and verify the patterns", "preview one photograph", "capture a small session",
-              "reconstruct the maps",
-              "compare with the ground truth", "export", "layout at 1024 x 700",
-              "the viewport draws the maps")
+# the rigs the self-test knows: the shipped model it loads and the camera binning it captures at
+SELF_TEST_RIGS = {"mini": ("mini-16", 4), "kang2018": ("kang2018-32", 16)}
+
+
+def step_names(model: str = "mini-16") -> tuple[str, ...]:
+    return ("connect to the virtual rig", "light one LED", "calibrate the camera",
+            f"load the shipped model {model}",
+            "upload and verify the patterns", "preview one photograph", "capture a small session",
+            "reconstruct the maps",
+            "compare with the ground truth", "export", "layout at 1024 x 700",
+            "the viewport draws the maps")
+
+
+STEP_NAMES = step_names()
 
 
 class Heartbeat:
@@ -235,9 +244,15 @@ class ClickThrough:
         return ok
 
 
-def run_self_test(out_dir: str, binning: int = 4, all_renders: bool = True) -> int:
-    """``binning`` of the virtual camera (4: 64 x 51 pixels on mini); ``all_renders`` compares
-    under all of the demo's lights (else the first only, faster)."""
+def run_self_test(out_dir: str, binning: int | None = None, all_renders: bool = True,
+                  rig: str = "mini") -> int:
+    """``rig``: a key of SELF_TEST_RIGS (its shipped model is loaded); ``binning`` of the virtual
+    camera (default the rig's: 4 on mini, 64 x 51 pixels; 16 on kang2018, 171 x 137);
+    ``all_renders`` compares under all of the demo's lights (else the first only, faster)."""
+    if rig not in SELF_TEST_RIGS:
+        raise ValueError(f"the self-test runs on {' or '.join(SELF_TEST_RIGS)}, not {rig!r}")
+    model, default_binning = SELF_TEST_RIGS[rig]
+    binning = default_binning if binning is None else binning
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
     os.environ["LUMISTAGE_SETTINGS"] = str(out / "settings.ini")
@@ -260,7 +275,7 @@ def run_self_test(out_dir: str, binning: int = 4, all_renders: bool = True) -> i
     preload_with_splash(app)  # as `lumistage studio` does: before the window and its heartbeat
     settings = Settings()
     settings.set("sessions_root", str(out / "sessions"))
-    settings.set("rig", "mini")
+    settings.set("rig", rig)
     settings.set("device_url", "virtual")
     window = MainWindow(settings=settings, connect_virtual=True)
     window.resize(1280, 960)
@@ -283,8 +298,8 @@ def run_self_test(out_dir: str, binning: int = 4, all_renders: bool = True) -> i
                 120,
                 lambda: st.calibration_path is not None)
         ct.screenshot(Step.CALIBRATE)
-        if ct.step(Step.PATTERNS, "load the shipped model mini-16", lambda: p[Step.PATTERNS].load("mini-16"),
-                   60, lambda: st.model is not None):
+        if ct.step(Step.PATTERNS, f"load the shipped model {model}", lambda: p[Step.PATTERNS].load(model),
+                   120, lambda: st.model is not None):
             ct.step(Step.PATTERNS, "upload and verify the patterns",
                     ct.click(p[Step.PATTERNS].upload_button), 60)
         ct.screenshot(Step.PATTERNS)
@@ -333,7 +348,7 @@ def run_self_test(out_dir: str, binning: int = 4, all_renders: bool = True) -> i
           f"({heart.worst_where}), longest busy stretch {worst_busy} ms of its own CPU; "
           f"machine load {load:.1f} on {os.cpu_count()} cores")
     missing = [name for name, ok, _ in ct.results if not ok]
-    expected = set(STEP_NAMES)
+    expected = set(step_names(model))
     skipped = sorted(expected - {name for name, _, _ in ct.results})
     for name in skipped:
         print(f"SKIP {name}: an earlier step did not finish", flush=True)
