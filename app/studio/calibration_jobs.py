@@ -23,9 +23,16 @@ def board_spec(text: str = BOARD):
     return spec_cls(cols, rows, float(square), float(marker))
 
 
+VIRTUAL_SENSOR_WIDTH = 1024  # px: the virtual ChArUco photographs' sensor, about (mini's camera x 2)
+
+
 def camera_job(token, rig, cal_path: Path, images: Path | None = None, plane: Path | None = None,
-               scale: int = 2):
-    """Intrinsics and pose from ChArUco views: rendered by the virtual rig, or a folder of photos."""
+               scale: int | None = None):
+    """Intrinsics and pose from ChArUco views: rendered by the virtual rig, or a folder of photos.
+
+    ``scale``: the virtual sensor's resolution x the rig camera's; default the whole multiple
+    nearest ``VIRTUAL_SENSOR_WIDTH`` (2 on mini; 1 on kang2018, whose 2736 px camera at 2x made
+    each view 96 Mpx, minutes a view)."""
     import cv2
 
     from pipeline.errors import LumistageError
@@ -39,6 +46,8 @@ def camera_job(token, rig, cal_path: Path, images: Path | None = None, plane: Pa
         poses = need_attr(charuco, "standard_views", "Camera calibration")(spec)
         pinhole = need_attr("pipeline.acquisition.geometry", "PinholeCamera", "Camera calibration")
         base = pinhole.from_rig(rig.camera)
+        if scale is None:
+            scale = max(1, round(VIRTUAL_SENSOR_WIDTH / base.width))
         truth = base.resized(base.width * scale, base.height * scale)
         yield (0, len(poses) + 2, "photographing the board on the sample plane")
         plane_img = render(truth, spec, spec.plane_pose(), supersample=2, seed=1)

@@ -24,8 +24,9 @@ from PySide6.QtCore import QElapsedTimer, QEventLoop, QTimer
 
 from app.studio.session_state import Step, StepState
 
-# the rigs the self-test knows: the shipped model it loads and the camera binning it captures at
-SELF_TEST_RIGS = {"mini": ("mini-16", 4), "kang2018": ("kang2018-32", 16)}
+# the rigs the self-test knows: the shipped model it loads, the camera binning it captures at and
+# how many times longer than on mini its steps may take
+SELF_TEST_RIGS = {"mini": ("mini-16", 4, 1.0), "kang2018": ("kang2018-32", 16, 5.0)}
 
 
 def step_names(model: str = "mini-16") -> tuple[str, ...]:
@@ -118,7 +119,8 @@ def wait_for(predicate: Callable[[], bool], timeout_s: float) -> bool:
 
 
 class ClickThrough:
-    def __init__(self, window, out: Path, heart: Heartbeat) -> None:
+    def __init__(self, window, out: Path, heart: Heartbeat, patience: float = 1.0) -> None:
+        self.patience = patience  # x every step's time limit (the 10,240-LED rig is slower)
         self.heart = heart
         self.w = window
         self.out = out
@@ -223,6 +225,7 @@ class ClickThrough:
             return False
         finished = done or (lambda: self.w.state.step_state(step) in (StepState.DONE, StepState.ATTENTION)
                             and not self.w.pool.busy())
+        timeout_s *= self.patience
         ok_wait = wait_for(lambda: finished() and not self.w.pool.busy(), timeout_s)
         self.heart.activity = "the click-through"
         errors = self.w.sink.history[errors_before:]
@@ -251,7 +254,7 @@ def run_self_test(out_dir: str, binning: int | None = None, all_renders: bool = 
     ``all_renders`` compares under all of the demo's lights (else the first only, faster)."""
     if rig not in SELF_TEST_RIGS:
         raise ValueError(f"the self-test runs on {' or '.join(SELF_TEST_RIGS)}, not {rig!r}")
-    model, default_binning = SELF_TEST_RIGS[rig]
+    model, default_binning, patience = SELF_TEST_RIGS[rig]
     binning = default_binning if binning is None else binning
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -282,7 +285,7 @@ def run_self_test(out_dir: str, binning: int | None = None, all_renders: bool = 
     window.show()
     heart = Heartbeat()
     heart.start()
-    ct = ClickThrough(window, out, heart)
+    ct = ClickThrough(window, out, heart, patience)
     p = window.panels
     st = window.state
     try:
