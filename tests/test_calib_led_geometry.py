@@ -116,9 +116,8 @@ def test_cli_calibrates_a_subset_of_a_perturbed_rig(tmp_path: Path,
 
 
 def test_cli_refuses_what_it_cannot_do(capsys: pytest.CaptureFixture[str]) -> None:
-    from app.cli.cmd_led_geometry import _true_rig
     from app.cli.main import main
-    from pipeline.calibration.led_virtual import select_leds
+    from pipeline.calibration.led_virtual import select_leds, true_rig_from_text
 
     assert main(["calibrate", "led-geometry", "--out", "x.json"]) != 0
     assert "only --virtual" in capsys.readouterr().err
@@ -128,5 +127,5 @@ def test_cli_refuses_what_it_cannot_do(capsys: pytest.CaptureFixture[str]) -> No
     with pytest.raises(LumistageError, match="--every"):
         select_leds(rig, 0)
     with pytest.raises(LumistageError, match="perturbed:SEED"):
-        _true_rig("perturbed:x", rig)
+        true_rig_from_text("perturbed:x", rig)
     assert len(select_leds(rig, 8, "top")) == 24

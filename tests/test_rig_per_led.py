@@ -160,5 +160,8 @@ def test_a_model_of_the_nominal_rig_refuses_a_calibrated_rig() -> None:
 
     rig = rig_from_dict(_perturbed_doc()[0])
     load_model("mini-16", load_rig("mini"))
-    with pytest.raises(LumistageError, match="train or pick a model for this rig"):
+    with pytest.raises(LumistageError, match=r"trained for the nominal rig 'mini'.*a calibrated rig needs "
+                       r"a model trained for it: lumistage train --rig"):
         load_model("mini-16", rig)
+    with pytest.raises(LumistageError, match="train or pick a model for this rig"):
+        load_model("mini-16", load_rig("kang2018-gt"))  # another rig altogether: the plain message

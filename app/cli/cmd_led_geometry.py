@@ -33,25 +33,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(func=run)
 
 
-def _true_rig(text: str, nominal):  # type: ignore[no-untyped-def]
-    from pipeline.calibration.led_geometry import perturbed_rig
-    from pipeline.errors import LumistageError
-    from pipeline.physics.rig import load_rig
-
-    if text.startswith("perturbed"):
-        _, _, seed = text.partition(":")
-        try:
-            return perturbed_rig(nominal, int(seed or "0"))
-        except ValueError:
-            raise LumistageError(f"--true-rig {text!r}: expected perturbed:SEED or a rig file") from None
-    return load_rig(text)
-
-
 def run(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from pipeline.calibration.led_virtual import figures, run_virtual, select_leds
+    from pipeline.calibration.led_virtual import figures, run_virtual, select_leds, true_rig_from_text
     from pipeline.errors import LumistageError
     from pipeline.physics.rig import load_rig, save_rig_dict
 
@@ -59,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
         raise LumistageError("calibrate led-geometry: only --virtual captures are implemented; a real rig "
                              "needs its mirror stage poses (docs/calibration.md)")
     nominal = load_rig(args.rig)
-    true_rig = _true_rig(args.true_rig, nominal)
+    true_rig = true_rig_from_text(args.true_rig, nominal)
     leds = select_leds(nominal, args.every, args.board)
     print(f"calibrating {len(leds)} of {nominal.num_leds} LEDs of {nominal.name!r} "
           f"(true rig: {args.true_rig})")

@@ -40,6 +40,8 @@ class LedProgress:
     total: int
     led: int
     detail: str = ""
+    pose: int = -1  # mirror stage: the pose's index in ``poses`` (-1 on the patch)
+    poses: int = 0  # mirror stage: how many poses there are
 
 
 @dataclass
@@ -50,6 +52,7 @@ class LedCalibration:
     power_rgb: np.ndarray
     exponents: np.ndarray  # (c,) Ψ_l = c^k; nominal uniform LEDs 0
     line_rms_mm: dict[int, float] = field(default_factory=dict)  # triangulation residual per LED
+    poses_seen: dict[int, int] = field(default_factory=dict)  # mirror poses that showed the LED
     fits: dict[int, OrientationFit] = field(default_factory=dict)
     unresolved: dict[int, str] = field(default_factory=dict)  # LED -> why it kept its nominal values
 
@@ -96,7 +99,7 @@ def calibrate_leds(nominal: Rig, controller: Any, mirror_camera: Callable[[Mirro
         plan.append((i, pose, leds[seen]))
     total = sum(len(p[2]) for p in plan)
     done = 0
-    for _i, pose, subset in plan:
+    for i, pose, subset in plan:
         if not len(subset):
             continue
         cam = mirror_camera(pose)
@@ -114,8 +117,10 @@ def calibrate_leds(nominal: Rig, controller: Any, mirror_camera: Callable[[Mirro
                 fluxes[int(led)].append(float(spot.total.mean()) * omega
                                         / (exposure * cam.counts_per_unit_s * MIRROR_REFLECTANCE))
             done += 1
-            yield LedProgress("mirror", done, total, int(led), "seen" if spot is not None else "not seen")
+            yield LedProgress("mirror", done, total, int(led), "seen" if spot is not None else "not seen",
+                              i, len(poses))
     for led, ls in lines.items():
+        cal.poses_seen[led] = len(ls)
         try:
             cal.positions[led], cal.line_rms_mm[led] = triangulate(ls)
         except CalibrationDataError as exc:

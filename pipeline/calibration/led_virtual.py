@@ -6,7 +6,7 @@ The virtual controller and cameras serve a *true* rig (by default the nominal on
 
 from __future__ import annotations
 
-from collections.abc import Generator
+from collections.abc import Callable, Generator
 from typing import Any
 
 import numpy as np
@@ -30,10 +30,30 @@ def select_leds(rig: Rig, every: int = 1, board: str | None = None) -> np.ndarra
     return idx[::every]
 
 
+def true_rig_from_text(text: str, nominal: Rig) -> Rig:
+    """The rig the virtual devices really have: ``perturbed:SEED`` of ``nominal``, or a rig file."""
+    from pipeline.calibration.led_geometry import perturbed_rig
+    from pipeline.physics.rig import load_rig
+
+    if text.startswith("perturbed"):
+        _, _, seed = text.partition(":")
+        try:
+            return perturbed_rig(nominal, int(seed or "0"))
+        except ValueError:
+            raise LumistageError(f"true rig {text!r}: expected perturbed:SEED or a rig file") from None
+    return load_rig(text)
+
+
 def run_virtual(nominal: Rig, true_rig: Rig, leds: np.ndarray, *, scale: int = 2, binning: int = 1,
-                seed: int = 0, albedo: float = 0.8, patch_frames: int = 4, mirror_photometry: bool = True
+                seed: int = 0, albedo: float = 0.8, patch_frames: int = 4, mirror_photometry: bool = True,
+                client: Any = None, led_state: Callable[[], np.ndarray] | None = None
                 ) -> Generator[LedProgress, None, LedCalibration]:
-    """The whole calibration with the virtual rig photographing the mirror and the patch."""
+    """The whole calibration with the virtual rig photographing the mirror and the patch.
+
+    ``client`` and ``led_state``: a virtual controller already open (the studio's connection)
+    and what its LEDs show; without them a virtual controller is started for this run. Either
+    way the cameras photograph ``true_rig``: the controller only switches LEDs.
+    """
     from pipeline.acquisition.mirror_target import VirtualMirrorCamera, mirror_poses
     from pipeline.acquisition.samples import DIFFUSE_PATCH_ALBEDO, builtin_sample
     from pipeline.acquisition.virtual_camera import VirtualCamera
@@ -43,22 +63,32 @@ def run_virtual(nominal: Rig, true_rig: Rig, leds: np.ndarray, *, scale: int = 2
         raise LumistageError(f"the true rig has {true_rig.num_leds} LEDs, the nominal {nominal.num_leds}")
     if abs(albedo - DIFFUSE_PATCH_ALBEDO) > 1e-12:
         raise LumistageError(f"the virtual diffuse patch has albedo {DIFFUSE_PATCH_ALBEDO}, not {albedo}")
+    if (client is None) != (led_state is None):
+        raise LumistageError("run_virtual: give both the controller client and its LED state, or neither")
+
+    def run(controller: Any, state: Callable[[], np.ndarray]) -> Generator[LedProgress, None, LedCalibration]:
+        patch = VirtualCamera(true_rig, builtin_sample("diffuse-patch", 256), state, binning=binning,
+                              seed=seed + 1)
+        poses = mirror_poses(nominal)
+
+        def mirror_camera(pose: Any) -> VirtualMirrorCamera:
+            return VirtualMirrorCamera(true_rig, pose, state, scale=scale, seed=seed)
+
+        try:
+            return (yield from calibrate_leds(nominal, controller, mirror_camera, patch, poses, leds, albedo,
+                                              patch_frames, mirror_photometry))
+        finally:
+            patch.close()
+
+    if client is not None and led_state is not None:
+        return (yield from run(client, led_state))
     handle = start_virtual_controller(true_rig)
     try:
-        client = LedControllerClient.open(handle.url)
+        own = LedControllerClient.open(handle.url)
         try:
-            state = handle.controller.led_state
-            patch = VirtualCamera(true_rig, builtin_sample("diffuse-patch", 256), state, binning=binning,
-                                  seed=seed + 1)
-            poses = mirror_poses(nominal)
-
-            def mirror_camera(pose: Any) -> VirtualMirrorCamera:
-                return VirtualMirrorCamera(true_rig, pose, state, scale=scale, seed=seed)
-
-            return (yield from calibrate_leds(nominal, client, mirror_camera, patch, poses, leds, albedo,
-                                                  patch_frames, mirror_photometry))
+            return (yield from run(own, handle.controller.led_state))
         finally:
-            client.close()
+            own.close()
     finally:
         handle.stop()
 

@@ -386,12 +386,36 @@ class LdaeModel:
         self.net.to(device)
         return self
 
-    def check_rig(self, rig: Rig) -> None:
-        if rig.hash != self.rig_hash or rig.num_leds != self.num_leds:
-            raise LumistageError(
-                f"{self.path}: this model was made for rig {self.rig_name!r} (hash "
+    def trained_for_nominal_rig(self) -> bool:
+        """Whether the model's rig is a built-in (nominal) rig as shipped: its name and hash match."""
+        from pipeline.physics.rig import BUILTIN_RIGS, load_rig
+
+        if self.rig_name not in BUILTIN_RIGS:
+            return False
+        try:
+            return load_rig(self.rig_name).hash == self.rig_hash
+        except LumistageError:
+            return False
+
+    def rig_mismatch(self, rig: Rig) -> str | None:
+        """Why this model cannot be used with ``rig`` (None when it can). A model of the nominal rig
+        and a calibrated (per-LED) rig is said as such: the calibrated rig needs its own model."""
+        if rig.hash == self.rig_hash and rig.num_leds == self.num_leds:
+            return None
+        if rig.summary()["per_led"] and rig.num_leds == self.num_leds and self.trained_for_nominal_rig():
+            file = rig.path if rig.path and not rig.path.startswith("<") else "FILE"
+            return (f"{self.path}: this model was trained for the nominal rig {self.rig_name!r} (hash "
+                    f"{self.rig_hash[:12]}); the rig in use, {rig.name!r} (hash {rig.hash[:12]}), is "
+                    f"calibrated, and a calibrated rig needs a model trained for it: lumistage train "
+                    f"--rig {file} --out RUN (or use the nominal rig with this model)")
+        return (f"{self.path}: this model was made for rig {self.rig_name!r} (hash "
                 f"{self.rig_hash[:12]}, {self.num_leds} LEDs), not for rig {rig.name!r} (hash "
                 f"{rig.hash[:12]}, {rig.num_leds} LEDs); train or pick a model for this rig")
+
+    def check_rig(self, rig: Rig) -> None:
+        why = self.rig_mismatch(rig)
+        if why is not None:
+            raise LumistageError(why)
 
 
 def load_model(name_or_path: str | Path, rig: Rig | None = None) -> LdaeModel:
