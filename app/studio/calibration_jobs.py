@@ -8,9 +8,12 @@ sessions like any other, kept beside the calibration file so a fit can be re-run
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from app.studio.parts import need_attr
+from app.studio.settings import DEFAULTS
 
 BOARD = "9x7:12:9"  # COLUMNSxROWS:SQUARE_MM:MARKER_MM, the command line's default board
 TARGETS = {"color": "colorchecker-passport", "albedo": "diffuse-patch", "leds": "diffuse-patch"}
@@ -124,3 +127,77 @@ def _capture_target(token, step, rig, client, virtual, patterns, folder: Path, b
             yield (event.done, event.total, f"target: {event.message}")
     finally:
         camera.close()
+
+
+# LED geometry on the virtual rig: a small LED subset so the studio run takes well under a minute
+# (every 40th LED of mini: 16 LEDs, 89 photographs, ~25 s on a loaded 2-core machine), and a true
+# rig the virtual devices really have, perturbed from the nominal one, so the figures mean something.
+LED_EVERY = int(DEFAULTS["led_geometry_every"])
+LED_TRUE_RIG = str(DEFAULTS["led_geometry_true_rig"])
+
+
+@dataclass
+class LedGeometryResult:
+    """What the Calibrate step shows after an LED geometry run, and the files it wrote."""
+
+    nominal: Any  # the rig calibrated (the one in use when the run started)
+    true_rig: Any  # the virtual rig's true rig (None on a real rig)
+    true_rig_text: str
+    calibration: Any  # pipeline.calibration.led_capture.LedCalibration
+    rows: list  # led_report.LedRow per LED asked for
+    curves: list  # led_report.PsiCurve of a few LEDs
+    figures: dict | None  # led_virtual.figures against the true rig
+    rig_path: Path  # the calibrated rig file written
+    report_path: Path
+    rig_hash: str
+    seconds: float
+
+
+def led_rig_file(cal_dir: Path, nominal) -> Path:
+    """Where a studio run writes the calibrated rig: beside the nominal rig's calibration.json."""
+    return Path(cal_dir) / f"{nominal.name}-calibrated.json"
+
+
+def led_geometry_job(token, nominal, client, virtual, cal_dir: Path, every: int = LED_EVERY,
+                     true_rig_text: str = LED_TRUE_RIG, binning: int = 1, frames: int = 4):
+    """Positions (flat mirror at its poses), then normals, power and Ψ (diffuse patch), of every
+    ``every``-th LED of ``nominal``; yields ``LedProgress`` per photograph and returns a
+    ``LedGeometryResult``. The virtual rig's cameras photograph ``true_rig_text``'s rig through
+    the open controller; a real mirror stage is not wired in (the command line says the same)."""
+    import json
+    import time
+
+    from pipeline.errors import LumistageError
+
+    virtual_mod = "pipeline.calibration.led_virtual"
+    if virtual is None or client is None:
+        raise LumistageError("LED geometry calibration runs on the virtual rig only: a real rig's mirror "
+                             "stage poses are not wired in yet (docs/calibration.md); connect to virtual")
+    run_virtual = need_attr(virtual_mod, "run_virtual", "LED geometry calibration")
+    select_leds = need_attr(virtual_mod, "select_leds", "LED geometry calibration")
+    figures = need_attr(virtual_mod, "figures", "LED geometry calibration")
+    true_rig = need_attr(virtual_mod, "true_rig_from_text", "LED geometry calibration")(true_rig_text,
+                                                                                        nominal)
+    report = "pipeline.calibration.led_report"
+    rig_mod = "pipeline.physics.rig"
+    t0 = time.monotonic()
+    leds = select_leds(nominal, every)
+    cal = yield from run_virtual(nominal, true_rig, leds, binning=binning, patch_frames=frames,
+                                 client=client, led_state=virtual.controller.led_state)
+    token.checkpoint()  # a cancel after the last photograph writes nothing
+    doc = cal.rig_document(nominal, f"{nominal.name} calibrated in the studio's Calibrate step "
+                           f"({len(cal.fits)} of {nominal.num_leds} LEDs measured; virtual rig, true rig "
+                           f"{true_rig_text})")
+    doc["name"] = f"{nominal.name}-calibrated"
+    out = led_rig_file(cal_dir, nominal)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    need_attr(rig_mod, "save_rig_dict", "LED geometry calibration")(doc, out)
+    fig = figures(nominal, true_rig, cal)
+    report_path = out.with_name(out.stem + "-report.json")
+    report_path.write_text(json.dumps(fig, indent=1) + "\n", encoding="utf-8")
+    rows = need_attr(report, "led_rows", "LED geometry calibration")(nominal, cal, true_rig)
+    picks = need_attr(report, "plotted_leds", "LED geometry calibration")(cal)
+    curves = need_attr(report, "psi_curves", "LED geometry calibration")(nominal, cal, picks, true_rig)
+    saved = need_attr(rig_mod, "load_rig", "LED geometry calibration")(out)
+    return LedGeometryResult(nominal, true_rig, true_rig_text, cal, rows, curves, fig, out, report_path,
+                             saved.hash, time.monotonic() - t0)

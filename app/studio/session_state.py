@@ -43,6 +43,7 @@ class StudioState(QObject):
 
     step_changed = Signal(object, object, str)  # Step, StepState, note
     rig_changed = Signal(object)  # Rig
+    rig_requested = Signal(str)  # a rig file another step asks the Rig step to load (and reconnect)
     device_changed = Signal(object)  # client or None
     model_changed = Signal(object)  # LdaeModel or None
     session_changed = Signal(object)  # Path or None
@@ -81,6 +82,10 @@ class StudioState(QObject):
     def set_rig(self, rig: Any) -> None:
         self.rig = rig
         self.rig_changed.emit(rig)
+
+    def request_rig(self, name_or_path: str) -> None:
+        """Ask the Rig step to switch to this rig (the Calibrate step's "Use this rig")."""
+        self.rig_requested.emit(str(name_or_path))
 
     def set_device(self, client: Any, url: str = "", virtual: Any = None) -> None:
         self.client, self.device_url, self.virtual = client, url, virtual

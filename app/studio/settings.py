@@ -33,6 +33,10 @@ DEFAULTS: dict[str, Any] = {
     "cluster_tls_ca_file": "",
     "cluster_tls_cert": "",
     "cluster_tls_key": "",
+    # LED geometry calibration on the virtual rig (Calibrate step): a small LED subset, so the run
+    # takes well under a minute, and the true rig the virtual devices have (docs/calibration.md)
+    "led_geometry_every": 40,
+    "led_geometry_true_rig": "perturbed:0",
     "geometry": b"",
     "window_state": b"",
 }

@@ -21,12 +21,16 @@ from PySide6.QtWidgets import (
     QLabel,
     QPlainTextEdit,
     QPushButton,
+    QTabWidget,
+    QVBoxLayout,
+    QWidget,
 )
 
 from app.studio.panels.base import Panel, ProgressWithEta
 from app.studio.parts import has_part
+from app.studio.rig_kind import is_calibrated, rig_kind_html
 from app.studio.session_state import Step, StepState
-from app.studio.wrapping import breakable
+from app.studio.wrapping import breakable, breakable_html
 
 log = logging.getLogger("lumistage.studio.calibrate")
 
@@ -61,15 +65,14 @@ def age_text(when: dt.datetime | None, now: dt.datetime | None = None) -> str:
 class CalibratePanel(Panel):
     step = Step.CALIBRATE
     title = "2. Calibrate"
-    help_text = ("Calibrate in this order: camera, colour, albedo scale, LED power. Each <b>Run</b> "
-                 "photographs its target (the virtual rig renders ChArUco boards, a ColorChecker and a "
-                 "diffuse patch) and updates <code>calibration.json</code>; later sessions record it and "
-                 "reconstruction applies it. Optional on the virtual rig: without it the rig file's "
-                 "nominal values are used.")
+    help_text = ("Camera, colour, albedo scale, LED power, in this order, into "
+                 "<code>calibration.json</code>; <b>LED geometry</b> measures each LED into a calibrated "
+                 "rig file. Optional on the virtual rig (nominal values otherwise).")
 
     def __init__(self, ctx, parent=None) -> None:
         super().__init__(ctx, parent)
         self.calibration = None
+        self._model_warning = False  # the notice says the loaded model refuses the calibrated rig
         self.load_button = QPushButton("Load calibration.json…")
         self.load_button.setToolTip("Use an existing calibration for the next captures")
         self.path_label = QLabel("no calibration loaded")
@@ -99,10 +102,25 @@ class CalibratePanel(Panel):
         r = QHBoxLayout()
         r.addWidget(self.load_button)
         r.addWidget(self.path_label, 1)
-        self.body.addLayout(r)
-        self.body.addWidget(box)
-        self.body.addWidget(self.progress)
-        self.body.addWidget(self.details, 1)
+        self.rig_label = QLabel("no rig loaded")
+        self.rig_label.setWordWrap(True)
+        self.rig_label.setToolTip("Nominal: the rig file as designed. Calibrated: a rig file with each LED's "
+                                  "measured values (LED geometry); a model is trained for one of them")
+        self.body.addWidget(self.rig_label)
+        self.tabs = QTabWidget()
+        files = QWidget()
+        fl = QVBoxLayout(files)
+        fl.setContentsMargins(0, 4, 0, 0)
+        fl.addLayout(r)
+        fl.addWidget(box)
+        fl.addWidget(self.progress)
+        fl.addWidget(self.details, 1)
+        self.tabs.addTab(files, "Camera, colour, albedo, LED power")
+        from app.studio.panels.led_geometry_view import LedGeometryView
+
+        self.led_geometry = LedGeometryView(self)
+        self.tabs.addTab(self.led_geometry, "LED geometry")
+        self.body.addWidget(self.tabs, 1)
         self.load_button.clicked.connect(self._browse)
         self._stamps: dict[str, dt.datetime | None] = {}  # each result's time, for its age
         self.age_timer = QTimer(self)
@@ -116,6 +134,10 @@ class CalibratePanel(Panel):
     def _rig_changed(self, rig) -> None:
         """Drop a calibration of another rig; reload the one at this rig's default place (work of
         an earlier run of the studio is not forgotten)."""
+        self.rig_label.setText(f"rig in use: {rig_kind_html(rig)}")
+        if self._model_warning and not is_calibrated(rig):
+            self.show_notice("")  # back on the nominal rig: the loaded model's warning is over
+            self._model_warning = False
         if self.calibration is not None and not self._fits(self.calibration, rig):
             self._forget()
         if self.calibration is None and has_part("pipeline.calibration.model"):
@@ -150,18 +172,26 @@ class CalibratePanel(Panel):
         return self.ctx.settings.get("device_url") == "virtual"
 
     def _mark_calibration(self, force: bool = False) -> None:
-        """Done when all four are calibrated, or when any is on the virtual rig; not started when
-        none is; otherwise (a real rig, some missing) it needs attention. A running calibration
-        keeps its mark unless ``force`` (its result has just been loaded)."""
+        """Mark the step (see ``calibration_mark``). A running calibration keeps its mark unless
+        ``force`` (its result has just been loaded)."""
         if not force and self.state.step_state(Step.CALIBRATE) == StepState.RUNNING:
             return
+        self.mark(*self.calibration_mark())
+
+    def calibration_mark(self, extra: str = "") -> tuple[StepState, str]:
+        """Done when all four are calibrated, or when any is on the virtual rig; not started when
+        none is; otherwise (a real rig, some missing) it needs attention. A calibrated rig in use
+        (LED geometry) and ``extra`` are added to the note."""
         cal, optional = self.calibration, self.optional()
         done = [] if cal is None else self._done_parts(cal)
-        if not done:
-            self.mark(StepState.NOT_STARTED, "optional on the virtual rig" if optional else "")
-            return
-        note = "all four calibrated" if len(done) == 4 else f"{', '.join(done)} calibrated"
-        self.mark(StepState.DONE if len(done) == 4 or optional else StepState.ATTENTION, note)
+        parts = [f"{', '.join(done)} calibrated" if len(done) < 4 else "all four calibrated"] if done else []
+        if is_calibrated(self.state.rig):  # the rig in use is a calibrated rig file
+            parts.append("calibrated rig in use")
+        if extra:
+            parts.append(extra)
+        if not parts:
+            return StepState.NOT_STARTED, "optional on the virtual rig" if optional else ""
+        return StepState.DONE if len(done) == 4 or optional else StepState.ATTENTION, "; ".join(parts)
 
     @staticmethod
     def _done_parts(cal) -> list[str]:
@@ -182,8 +212,11 @@ class CalibratePanel(Panel):
         """Where results go: the loaded calibration.json, else one per rig under the sessions folder."""
         if self.state.calibration_path is not None:
             return self.state.calibration_path
-        rig = self.state.rig.name if self.state.rig is not None else "rig"
-        return Path(self.ctx.settings.get("sessions_root")) / "calibration" / rig / "calibration.json"
+        rig = self.state.rig
+        name = "rig" if rig is None else rig.name
+        if is_calibrated(rig):  # a calibrated rig file has its own hash: its own calibration.json
+            name = f"{name}-{rig.hash[:12]}"
+        return Path(self.ctx.settings.get("sessions_root")) / "calibration" / name / "calibration.json"
 
     def _browse(self) -> None:
         path, _ = QFileDialog.getOpenFileName(self, "calibration.json", "", "Calibration (*.json)")
@@ -322,6 +355,34 @@ class CalibratePanel(Panel):
                      on_error=lambda _e: self.mark(StepState.ATTENTION, f"{kind} calibration failed"),
                      on_cancel=lambda: self.mark(StepState.ATTENTION, f"{kind} calibration cancelled"),
                      on_finish=self._finished, context=f"{kind.capitalize()} calibration")
+
+    def led_geometry_done(self, result) -> None:
+        """An LED geometry run wrote a calibrated rig file: the step says so, and warns when the
+        loaded model would not take it."""
+        self.mark(*self.calibration_mark("LED geometry measured"))
+        self.warn_about_model(result.rig_path)
+
+    def warn_about_model(self, rig_path: Path) -> None:
+        """The loaded model and the calibrated rig: a model of the nominal rig refuses it (rig hash),
+        so say now what using that rig needs, not when a capture fails."""
+        model = self.state.model
+        if model is None or not hasattr(model, "rig_mismatch"):
+            return
+        from pipeline.physics.rig import load_rig
+
+        try:
+            why = model.rig_mismatch(load_rig(rig_path))
+        except Exception as exc:  # the file was just written; if it cannot be read, say that instead
+            self.ctx.sink.report(exc, "Reading the calibrated rig")
+            return
+        if why:
+            if model.trained_for_nominal_rig():  # the usual case, said short: the log has the whole line
+                why = (f"{Path(str(model.path)).name} was trained for the nominal rig {model.rig_name!r}; "
+                       "a calibrated rig needs a model trained for it: lumistage train --rig "
+                       f"{rig_path} --out RUN")
+            log.warning("%s", why)
+            self.show_notice(breakable_html(why), "warning")
+            self._model_warning = True
 
     def _progress(self, value) -> None:
         if isinstance(value, tuple) and len(value) >= 2:

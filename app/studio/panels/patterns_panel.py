@@ -22,7 +22,9 @@ from PySide6.QtWidgets import (
 
 from app.studio.panels.base import Panel, ProgressWithEta
 from app.studio.parts import need_attr
+from app.studio.rig_kind import is_calibrated
 from app.studio.session_state import Step, StepState
+from app.studio.wrapping import breakable_html
 from pipeline.errors import LumistageError
 from widgets.loss_plot import LossPlot
 from widgets.pattern_gallery import PatternGallery
@@ -189,11 +191,19 @@ class PatternsPanel(Panel):
             self.mark(StepState.ATTENTION, f"{name} loaded — upload to the device")
 
     def _rig_changed(self, rig) -> None:
-        if self.state.model is not None and self.state.model.rig_hash != rig.hash:
+        model = self.state.model
+        if model is not None and model.rig_hash != rig.hash:
+            why = model.rig_mismatch(rig) if hasattr(model, "rig_mismatch") else None
             self.state.set_model(None)
             self.gallery.set_patterns(rig, {})
             self.model_label.setText("no model loaded (the rig changed)")
-            self.mark(StepState.ATTENTION, "load a model for this rig")
+            if why and is_calibrated(rig):
+                # a nominal-rig model and a calibrated rig: say what is needed now, not at capture
+                self.show_notice(breakable_html(f"{model_name(model)} was unloaded — {why}"), "warning")
+                self.mark(StepState.ATTENTION, "the model is for the nominal rig — train one for the "
+                          "calibrated rig")
+            else:
+                self.mark(StepState.ATTENTION, "load a model for this rig")
         if not self._remembered_tried and self.state.model is None:
             self._remembered_tried = True
             self.load(self.ctx.settings.get("model"), remembered=True)

@@ -26,6 +26,7 @@ from app.studio.errors import ErrorReport
 from app.studio.panels.base import Panel
 from app.studio.panels.device_picker import DevicePicker, serial_port_entries
 from app.studio.parts import find
+from app.studio.rig_kind import rig_kind_html
 from app.studio.session_state import Step, StepState
 from pipeline.errors import DeviceError
 from widgets.led_layout_view import LedLayoutView
@@ -132,6 +133,7 @@ class RigPanel(Panel):
         # rig
         self.rig_combo = QComboBox()
         self.rig_combo.setEditable(False)
+        self.rig_combo.setSizeAdjustPolicy(QComboBox.SizeAdjustPolicy.AdjustToContents)  # a rig file's name
         for name in BUILTIN:
             self.rig_combo.addItem(name, name)
         self.rig_combo.setToolTip("Built-in rigs: mini (640 LEDs, fast on a CPU), kang2018-gt (2,560), "
@@ -238,6 +240,7 @@ class RigPanel(Panel):
         self.off_button.clicked.connect(self.all_off)
         self.layout_view.hovered.connect(self._hovered)
         self.state.model_changed.connect(self._model_changed)
+        self.state.rig_requested.connect(self.use_rig)
         self.state.device_changed.connect(self._device_changed)
         # a virtual controller's LEDs can be watched live
         self.watch = QTimer(self)
@@ -260,8 +263,9 @@ class RigPanel(Panel):
             return
         self.state.set_rig(rig)
         self.ctx.settings.set("rig", name_or_path)
-        boards = ", ".join(f"{b.name} {b.columns}x{b.rows}" for b in rig.boards)
-        self.rig_label.setText(f"<b>{rig.name}</b>: {rig.num_leds} LEDs ({boards}); hash {rig.hash[:12]}")
+        boards = ", ".join(f"{b.name} {b.num_leds}" if b.is_led_list else f"{b.name} {b.columns}x{b.rows}"
+                           for b in rig.boards)
+        self.rig_label.setText(f"{rig_kind_html(rig)}<br>{rig.num_leds} LEDs ({boards})")
         self.led_spin.setRange(0, rig.num_leds - 1)
         self.layout_view.set_rig(rig)
         log.info("rig %s loaded (%d LEDs)", rig.name, rig.num_leds)
@@ -277,6 +281,14 @@ class RigPanel(Panel):
             self.load_rig(name_or_path)
         else:
             self.rig_combo.setCurrentIndex(index)
+
+    def use_rig(self, name_or_path: str) -> None:
+        """Switch to this rig (asked by another step) and reconnect to the device it was on: a
+        virtual controller is started again for the new rig."""
+        connected = self.state.client is not None
+        self.select_rig(name_or_path)  # disconnects first
+        if connected and self.state.rig is not None:
+            self.connect_device()  # the device picker still names the device it was on
 
     def _browse_rig(self) -> None:
         path, _ = QFileDialog.getOpenFileName(self, "Rig file", "", "Rig files (*.json)")
