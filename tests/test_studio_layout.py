@@ -30,6 +30,13 @@ def laptop_problems(w, qtbot) -> list[str]:
         w.show_step(step)
         qtbot.wait(30)
         problems += window_problems(w, LAPTOP) + text_problems(w, step.value)
+        tabs = getattr(w.panels[step], "tabs", None)  # Calibrate: files and LED geometry
+        for i in range(1, tabs.count() if tabs is not None else 0):
+            tabs.setCurrentIndex(i)
+            qtbot.wait(30)
+            problems += window_problems(w, LAPTOP) + text_problems(w, f"{step.value} {tabs.tabText(i)}")
+        if tabs is not None:
+            tabs.setCurrentIndex(0)
     return problems
 
 

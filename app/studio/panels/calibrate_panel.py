@@ -95,10 +95,13 @@ class CalibratePanel(Panel):
             grid.setColumnStretch(2, 1)
             run.clicked.connect(lambda _c=False, k=kind: self.run_calibration(k))
             self.rows[kind] = (run, result, age)
+        grid.setColumnMinimumWidth(0, 220)  # titles in two or three lines, not four
         self.progress = ProgressWithEta()
         self.details = QPlainTextEdit()
         self.details.setReadOnly(True)
         self.details.setPlaceholderText("the loaded calibration's contents")
+        # a scroll area asks ~70 px by default; the calibrations above need that room on a laptop
+        self.details.setMinimumHeight(28)
         r = QHBoxLayout()
         r.addWidget(self.load_button)
         r.addWidget(self.path_label, 1)
