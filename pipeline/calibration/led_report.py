@@ -80,8 +80,9 @@ class PsiCurve:
 
 
 def plotted_leds(cal: LedCalibration, count: int = 5) -> list[int]:
-    """``count`` calibrated LEDs spread over the calibrated ones (first, last and between)."""
-    done = [int(k) for k in cal.leds if int(k) in cal.fits]
+    """``count`` calibrated LEDs spread over the fitted Ψ exponents (the flattest, the steepest and
+    between), so the plotted curves show the range the rig has rather than near-copies."""
+    done = sorted((int(k) for k in cal.leds if int(k) in cal.fits), key=lambda k: cal.fits[k].exponent)
     if len(done) <= count:
         return done
     picks = np.linspace(0, len(done) - 1, count).round().astype(int)
