@@ -153,9 +153,14 @@ class LedGeometryResult:
     seconds: float
 
 
+def calibrated_name(rig) -> str:
+    """The calibrated rig's name: ``mini-calibrated`` (once, when a calibrated rig is calibrated again)."""
+    return rig.name if rig.name.endswith("-calibrated") else f"{rig.name}-calibrated"
+
+
 def led_rig_file(cal_dir: Path, nominal) -> Path:
-    """Where a studio run writes the calibrated rig: beside the nominal rig's calibration.json."""
-    return Path(cal_dir) / f"{nominal.name}-calibrated.json"
+    """Where a studio run writes the calibrated rig: beside the rig's calibration.json."""
+    return Path(cal_dir) / f"{calibrated_name(nominal)}.json"
 
 
 def led_geometry_job(token, nominal, client, virtual, cal_dir: Path, every: int = LED_EVERY,
@@ -188,7 +193,7 @@ def led_geometry_job(token, nominal, client, virtual, cal_dir: Path, every: int 
     doc = cal.rig_document(nominal, f"{nominal.name} calibrated in the studio's Calibrate step "
                            f"({len(cal.fits)} of {nominal.num_leds} LEDs measured; virtual rig, true rig "
                            f"{true_rig_text})")
-    doc["name"] = f"{nominal.name}-calibrated"
+    doc["name"] = calibrated_name(nominal)
     out = led_rig_file(cal_dir, nominal)
     out.parent.mkdir(parents=True, exist_ok=True)
     need_attr(rig_mod, "save_rig_dict", "LED geometry calibration")(doc, out)
