@@ -80,3 +80,21 @@ def test_load_sample_from_folder_and_errors(tmp_path):
         load_sample(tmp_path / "nothing")
     with pytest.raises(LumistageError, match="no built-in sample"):
         builtin_sample("velvet")
+
+
+def test_virtual_samples_are_as_fine_as_the_binned_camera_sees():
+    """A texel per ~1.5 binned pixels on the plane, from the rig's own camera: the 2736 px
+    kang2018 camera at binning 16 sees 64 texels across (the old mini rule gave it 8)."""
+    from pipeline.acquisition.geometry import PinholeCamera
+    from pipeline.acquisition.samples import texels_seen_by
+    from pipeline.physics.rig import load_rig
+
+    mini, kang = load_rig("mini").camera, load_rig("kang2018").camera
+    assert [texels_seen_by(mini, b) for b in (1, 2, 4, 8)] == [96, 48, 24, 12]
+    assert texels_seen_by(kang, 16) == 64 and texels_seen_by(kang, 20) == 51
+    assert texels_seen_by(kang, 1) == 256  # bounded
+    assert texels_seen_by(mini, 64) == 8  # at least a few texels
+    # a camera model as well as a rig's camera, and a finer sensor sees finer texels
+    model = PinholeCamera.from_rig(kang)
+    assert texels_seen_by(model, 16) == 64
+    assert texels_seen_by(model.resized(model.width // 2, model.height // 2), 16) == 32

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -205,6 +206,28 @@ def split_pose(name: str) -> tuple[str, ChartPose | None]:
         raise LumistageError(f"{name!r}: only a ColorChecker takes a pose (@ANGLE,X,Y); "
                              f"charts: {', '.join(CHART_TARGETS)}")
     return base, ChartPose.parse(pose)
+
+
+TEXEL_PER_PIXEL_FOOTPRINT = 1.5  # a texel this many times the binned pixel's longer footprint
+MAX_VIRTUAL_TEXELS = 256
+
+
+def texels_seen_by(camera: Any, binning: int) -> int:
+    """Texels across the sample for a virtual capture by ``camera`` (an acquisition.geometry
+    PinholeCamera, or a rig's Camera) at ``binning``: each texel 1.5 x the binned pixel's longer
+    footprint on the sample plane at its centre, so every texel of the reconstruction holds a
+    camera pixel and the maps come out dense (24 on mini at binning 4; 64 on kang2018 at 16)."""
+    from pipeline.acquisition.geometry import PinholeCamera
+
+    cam = camera if isinstance(camera, PinholeCamera) else PinholeCamera.from_rig(camera)
+    centre = cam.center
+    distance = float(np.linalg.norm(centre))
+    # a pixel's footprint on the plane z = 0, stretched by the view's slant along y
+    slant = distance / max(abs(float(centre[2])), 1e-6)
+    footprint_mm = distance / float(cam.K[0, 0]) * slant * max(1, binning)
+    width_mm = EXTENT_MM[2] - EXTENT_MM[0]
+    texels = int(width_mm // (TEXEL_PER_PIXEL_FOOTPRINT * footprint_mm))
+    return max(8, min(MAX_VIRTUAL_TEXELS, texels))
 
 
 def is_builtin(name: str) -> bool:

@@ -116,10 +116,11 @@ def make_camera(_token, spec: str, rig, virtual, binning: int, seed: int = 0):
             raise LumistageError("the virtual camera only sees the virtual rig's LEDs; connect to "
                                  "'virtual' in step 1, or pick an OpenCV camera")
         load_sample = need_attr("pipeline.acquisition.samples", "load_sample", "The virtual camera")
+        texels_seen_by = need_attr("pipeline.acquisition.samples", "texels_seen_by", "The virtual camera")
         camera_cls = need_attr("pipeline.acquisition.virtual_camera", "VirtualCamera", "The virtual camera")
-        # Texels no finer than the binned camera pixels (about 1.25 mm x binning on the
-        # sample), so every texel of the reconstruction holds a pixel and the maps are dense.
-        sample = load_sample(arg or "glossy-checker", max(8, 96 // max(1, binning)))
+        # texels no finer than the binned camera pixels, so every texel of the reconstruction
+        # holds a pixel and the maps are dense (mini at binning 4: 24 across; kang2018 at 16: 64)
+        sample = load_sample(arg or "glossy-checker", texels_seen_by(rig.camera, binning))
         return camera_cls(rig, sample, virtual.controller.led_state, seed=seed, binning=binning)
     if kind == "opencv":
         camera_cls = need_attr("pipeline.acquisition.opencv_camera", "OpenCvCamera", "OpenCV cameras")
