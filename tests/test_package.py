@@ -93,12 +93,13 @@ def test_frozen_capture_talks_to_the_frozen_virtual_rig_over_socket(exe: Path, t
         proc.wait(timeout=30)
 
 
-def test_studio_self_test_under_xvfb(exe: Path, tmp_path: Path) -> None:
-    if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
-        pytest.fail("no DISPLAY: run under Xvfb (pytest-xvfb starts one) or xvfb-run")
+def test_studio_self_test_frozen(exe: Path, tmp_path: Path) -> None:
+    """Under X (Xvfb, pytest-xvfb) on the xcb platform; without a display server the frozen
+    studio's own headless path (Qt's offscreen platform, GL by EGL)."""
+    on_x = bool(os.environ.get("DISPLAY"))
     out = tmp_path / "self-test"
     res = frozen(exe, "studio", "--self-test", str(out), timeout=600, cwd=tmp_path,
-                 env={"QT_QPA_PLATFORM": "xcb"} if sys.platform.startswith("linux") else None)
+                 env={"QT_QPA_PLATFORM": "xcb"} if sys.platform.startswith("linux") and on_x else None)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert res.stdout.strip().splitlines()[-1] == "READY", res.stdout[-2000:]
     assert list(out.glob("*.png")), "no screenshots"

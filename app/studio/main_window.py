@@ -52,7 +52,7 @@ LOGGERS = ("lumistage", "pipeline")  # the studio's and the pipeline's loggers
 # The list is what a self-test run imported after its window opened (each an extension module's
 # load, or scipy's and numba's registries, holding the GIL for tens of ms): the device client
 # and virtual rig, calibration, the fitter's scipy parts, the model's weights reader, EXR.
-WARM_UP_MODULES = ("torch", "scipy.linalg", "scipy.optimize", "scipy.ndimage", "OpenEXR",
+WARM_UP_MODULES = ("torch", "cv2", "scipy.linalg", "scipy.optimize", "scipy.ndimage", "OpenEXR",
                    "safetensors.torch", "pipeline.physics.lumitexel", "pipeline.ldae.modelio",
                    "pipeline.device.client", "pipeline.device.virtual", "pipeline.calibration.charuco",
                    "pipeline.physics.colorchecker", "pipeline.acquisition.capture",
