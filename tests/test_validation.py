@@ -189,7 +189,8 @@ def test_batch_validate_ranks_a_library_and_names_the_session_without_maps(valid
     results = list(batch_validate_steps(order, root))
     outcomes = {Path(o.session).name: o for o in results[-1][2]}
     assert len(results) == 3
-    assert outcomes["unreconstructed"].status == "failed" and "no maps.json" in outcomes["unreconstructed"].error
+    missing = outcomes["unreconstructed"]
+    assert missing.status == "failed" and "no maps.json" in missing.error
     assert outcomes["true"].status == "done" and outcomes["true"].psnr_db_mean > 35
     assert outcomes["spoilt"].status == "done"
     assert outcomes["spoilt"].psnr_db_mean < outcomes["true"].psnr_db_mean - 5
