@@ -126,9 +126,11 @@ def _atomic_json(path: Path, doc: dict[str, Any]) -> None:
 def capture_virtual(folder: Path, rig: Any, sample: SvbrdfMaps, *, olat: bool, model: str, binning: int,
                     seed: int, cancel: Callable[[], bool] | None, stage: str, olat_rig: Any = None,
                     validation: int = 0, sensor: SensorSetup | None = None, flat: np.ndarray | None = None,
-                    patterns: np.ndarray | None = None) -> Iterator[DemoEvent]:
+                    patterns: np.ndarray | None = None, true_rig: Any = None) -> Iterator[DemoEvent]:
     """One virtual capture into ``folder`` (resumed if a previous run left it unfinished).
 
+    ``rig`` is the rig the session records (what reconstruction believes); ``true_rig`` (default
+    ``rig``) the one the virtual controller and camera light and render with.
     ``validation``: held-out photographs to add; ``patterns``: capture these (uint8) instead of
     the model's (the flat-field session)."""
     from pipeline.acquisition.capture import CaptureToken, run_capture
@@ -138,7 +140,7 @@ def capture_virtual(folder: Path, rig: Any, sample: SvbrdfMaps, *, olat: bool, m
 
     sensor = sensor or SensorSetup()
     resuming = (folder / MANIFEST).exists()
-    crig = open_capture_rig(rig, "virtual", CameraSpec("virtual"), binning=binning, seed=seed,
+    crig = open_capture_rig(true_rig or rig, "virtual", CameraSpec("virtual"), binning=binning, seed=seed,
                             sample_maps=sample, effects=sensor.effects())
     try:
         cam = crig.camera
@@ -279,10 +281,14 @@ def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, rig: str = 
                    binning: int | None = None, seed: int = 0, device: str = "cpu",
                    cancel: Callable[[], bool] | None = None,
                    renders: tuple[DemoRender, ...] = NOVEL_RENDERS, olat_rig: Any = None,
-                   decode: str | None = None, sensor: SensorSetup | None = None) -> Iterator[DemoEvent]:
+                   decode: str | None = None, sensor: SensorSetup | None = None,
+                   true_rig: str | Any = None, rig_file: str | Path | None = None) -> Iterator[DemoEvent]:
     """The demo as a generator of progress events; writes everything into ``out``.
 
     ``rig``: a key of DEMO_RIGS, which gives the default ``model``, ``binning`` and OLAT rig.
+    ``true_rig``: the rig the virtual devices really have (``perturbed:SEED``, a rig file, or a
+    Rig; default the nominal rig); ``rig_file``: the rig the sessions record and the
+    reconstruction believes (default the nominal rig); the model must be trained for it.
     ``olat_rig`` (a Rig, a subset of the rig's LEDs) shortens the OLAT capture for tests.
     ``decode``: the reconstruction's decode mode (default: reconstruct's).
     ``sensor``: the virtual sensor's effects and the corrections (default: all on).
@@ -302,11 +308,21 @@ def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, rig: str = 
     t_start, cpu_start = time.perf_counter(), time.process_time()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    capture_rig = load_rig(setup.rig)
+    capture_rig, devices_rig = demo_rigs(setup, true_rig, rig_file)
     if olat_rig is None and setup.olat_rig is not None:
+        if capture_rig.hash != load_rig(setup.rig).hash:
+            raise LumistageError(f"--rig-file on {rig}: its OLAT ground truth is rig {setup.olat_rig!r}, a "
+                                 f"subset of the nominal rig's LEDs, not of {capture_rig.name!r}")
         olat_rig = load_rig(setup.olat_rig)
     truth = load_sample(sample, resolution)
-    model = str(snapshot_model(model or setup.model, out / "model"))
+    from pipeline.ldae.modelio import load_model
+
+    snapshot = out / "model"
+    # a model of another rig is refused before anything is copied or captured
+    _record_rigs(out, capture_rig, devices_rig, write=False)  # a resume with other rigs is refused first
+    load_model(snapshot if (snapshot / "model.json").exists() else (model or setup.model), capture_rig)
+    _record_rigs(out, capture_rig, devices_rig)
+    model = str(snapshot_model(model or setup.model, snapshot))
     seconds: dict[str, float] = {}
 
     def timed(stage: str, steps: Iterator[Any], convert: Callable[[Any], DemoEvent]) -> Iterator[DemoEvent]:
@@ -331,13 +347,13 @@ def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, rig: str = 
                                                        load_sample("diffuse-patch", resolution), olat=False,
                                                        model=model, binning=binning, seed=seed + 2,
                                                        cancel=cancel, stage="flat-field", sensor=sensor,
-                                                       patterns=uniform),
+                                                       patterns=uniform, true_rig=devices_rig),
                          lambda e: e)
         flat, _ = fit_flat_field(Session.open(out / "flat-session"))
     yield from timed("capture", capture_virtual(out / "session", capture_rig, truth, olat=False,
                                                 model=model, binning=binning, seed=seed, cancel=cancel,
                                                 stage="capture", validation=VALIDATION_LIGHTS, sensor=sensor,
-                                                flat=flat),
+                                                flat=flat, true_rig=devices_rig),
                      lambda e: e)
     yield from timed("reconstruct", reconstruct_steps(out / "session", out / "maps", device, cancel=cancel,
                                                       decode=decode, saturation_mask=sensor.saturation_mask),
@@ -345,7 +361,7 @@ def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, rig: str = 
     yield from timed("olat_capture", capture_virtual(out / "olat-session", capture_rig, truth, olat=True,
                                                      model=model, binning=binning, seed=seed + 1,
                                                      cancel=cancel, stage="olat-capture", olat_rig=olat_rig,
-                                                     sensor=sensor, flat=flat),
+                                                     sensor=sensor, flat=flat, true_rig=devices_rig),
                      lambda e: e)
     yield from timed("olat_fit", reconstruct_steps(out / "olat-session", out / "olat-maps", device,
                                                    cancel=cancel, saturation_mask=sensor.saturation_mask),
@@ -389,6 +405,7 @@ def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, rig: str = 
     report = {
         "format": REPORT_FORMAT, "version": REPORT_VERSION,
         "sample": sample, "rig": capture_rig.name, "model": info.get("model"), "decode": decode,
+        "rig_file": _rig_summary(capture_rig), "true_rig": _rig_summary(devices_rig),
         "olat_rig": (olat_rig or capture_rig).name,
         "num_patterns": int(info["num_images"]), "map_resolution": list(gt.shape), "camera": info["camera"],
         "camera_noise": "virtual sensor: Poisson shot noise with a 10,000 e- full well (1 % of full scale at "
@@ -405,13 +422,72 @@ def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, rig: str = 
                        "rendered in the camera's image space under the session's held-out validation lights "
                        "and compared with those photographs (no ground truth)", **validation},
         "seconds": seconds,
-        "files": {"model": "model", "session": "session", "maps": "maps", "olat_session": "olat-session",
-                  "olat_maps": "olat-maps",
+        "files": {"model": "model", "rigs": RIGS_FILE, "session": "session", "maps": "maps",
+                  "olat_session": "olat-session", "olat_maps": "olat-maps",
                   "comparison": "comparison.png", "validation": "maps/validation.json",
                   "validation_figure": "maps/validation.png"},
     }
     _atomic_json(out / "report.json", report)
     yield DemoEvent("done", 1, 1, f"wrote {out / 'report.json'}")
+
+
+def demo_rigs(setup: DemoRig, true_rig: str | Any = None,
+              rig_file: str | Path | None = None) -> tuple[Any, Any]:
+    """(the rig the reconstruction believes, the rig the virtual devices have) of a demo.
+
+    Both default to the demo rig's nominal rig file; ``true_rig`` is ``perturbed:SEED``, a rig
+    name or file (pipeline.calibration.led_geometry.true_rig_from_spec), or a Rig."""
+    from pipeline.calibration.led_geometry import true_rig_from_spec
+    from pipeline.physics.rig import load_rig
+
+    nominal = load_rig(setup.rig)
+    believed = nominal if rig_file is None else load_rig(rig_file)
+    if believed.num_leds != nominal.num_leds:
+        raise LumistageError(f"--rig-file {rig_file}: rig {believed.name!r} has {believed.num_leds} LEDs, "
+                             f"the demo's rig {nominal.name!r} {nominal.num_leds}")
+    if true_rig is None:
+        devices = nominal
+    elif isinstance(true_rig, str):
+        devices = true_rig_from_spec(true_rig, nominal)
+    else:
+        devices = true_rig
+        if devices.num_leds != nominal.num_leds:
+            raise LumistageError(f"true rig {devices.name!r} has {devices.num_leds} LEDs, rig "
+                                 f"{nominal.name!r} {nominal.num_leds}")
+    return believed, devices
+
+
+def _rig_summary(rig: Any) -> dict[str, Any]:
+    return {"name": rig.name, "hash": rig.hash, "path": rig.path,
+            "version": int(rig.source.get("version", 1)),
+            "description": str(rig.source.get("description", ""))}
+
+
+RIGS_FILE = "rigs.json"  # which rigs a demo folder was made with (a resume must use the same)
+
+
+def _record_rigs(out: Path, believed: Any, devices: Any, write: bool = True) -> None:
+    """Record the two rigs in ``out`` (and the true rig's document); refuse to resume with others.
+
+    ``write=False`` only checks."""
+    from pipeline.physics.rig import save_rig_dict
+
+    doc = {"rig_file": _rig_summary(believed), "true_rig": _rig_summary(devices)}
+    path = out / RIGS_FILE
+    if path.exists():
+        old = json.loads(path.read_text(encoding="utf-8"))
+        for key, label in (("rig_file", "rig file"), ("true_rig", "true rig")):
+            was = old.get(key) or {}
+            if was.get("hash") != doc[key]["hash"]:
+                raise LumistageError(f"{out}: this demo folder was made with {label} {was.get('name')!r} "
+                                     f"(hash {str(was.get('hash'))[:12]}), not {doc[key]['name']!r} (hash "
+                                     f"{doc[key]['hash'][:12]}); use another --out")
+        return
+    if not write:
+        return
+    if devices.hash != believed.hash:  # self-contained: the rig the photographs really came from
+        save_rig_dict(json.loads(json.dumps(devices.source)), out / "true_rig.json")
+    _atomic_json(path, doc)
 
 
 def _validation_summary(report: dict[str, Any]) -> dict[str, Any]:

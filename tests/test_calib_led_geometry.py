@@ -23,6 +23,7 @@ from pipeline.calibration.led_geometry import (
     perturbed_rig,
     reflected_line,
     triangulate,
+    true_rig_from_spec,
 )
 from pipeline.errors import LumistageError
 from pipeline.physics.rig import load_rig
@@ -116,7 +117,6 @@ def test_cli_calibrates_a_subset_of_a_perturbed_rig(tmp_path: Path,
 
 
 def test_cli_refuses_what_it_cannot_do(capsys: pytest.CaptureFixture[str]) -> None:
-    from app.cli.cmd_led_geometry import _true_rig
     from app.cli.main import main
     from pipeline.calibration.led_virtual import select_leds
 
@@ -127,6 +127,10 @@ def test_cli_refuses_what_it_cannot_do(capsys: pytest.CaptureFixture[str]) -> No
         select_leds(rig, 1, "ceiling")
     with pytest.raises(LumistageError, match="--every"):
         select_leds(rig, 0)
-    with pytest.raises(LumistageError, match="perturbed:SEED"):
-        _true_rig("perturbed:x", rig)
+    for bad in ("perturbed:x", "perturbed:-1", "perturbedx:1"):
+        with pytest.raises(LumistageError, match="perturbed:SEED"):
+            true_rig_from_spec(bad, rig)
+    with pytest.raises(LumistageError, match="same LEDs"):
+        true_rig_from_spec("kang2018-gt", rig)
+    assert true_rig_from_spec("perturbed:5", rig).hash == perturbed_rig(rig, 5).hash
     assert len(select_leds(rig, 8, "top")) == 24

@@ -24,7 +24,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--rig", choices=("mini", "kang2018"), default="mini",
                    help="mini (640 LEDs, mini-16, OLAT over all LEDs) or kang2018 (the paper's 10,240 LEDs, "
                    "kang2018-32, OLAT over the 2,560 LEDs of kang2018-gt); default mini")
-    p.add_argument("--model", default=None, help="model name or folder (default: the rig's shipped model)")
+    p.add_argument("--model", default=None, help="model name or folder (default: the rig's shipped model); "
+                   "it must be trained for --rig-file")
+    p.add_argument("--true-rig", default=None,
+                   help="the rig the virtual controller and camera really have: perturbed:SEED (the nominal "
+                   "rig, LEDs moved 1-2 mm, tilted 1.5-2.5°, Ψ = cos^k, k in [0.3, 2], power ±5 %%) or a rig "
+                   "file (default: the nominal rig)")
+    p.add_argument("--rig-file", default=None,
+                   help="the rig file the sessions record and the reconstruction believes, e.g. one from "
+                   "`calibrate led-geometry` (default: the nominal rig)")
     p.add_argument("--decode", choices=("luminance", "rgb"), default=None,
                    help="decode mode of the reconstruction (default: reconstruct's)")
     p.add_argument("--resolution", type=int, default=DEFAULT_RESOLUTION,
@@ -83,13 +91,17 @@ def run(args: argparse.Namespace) -> int:
                          meter=args.meter, max_frames=args.max_frames)
     for ev in run_demo_steps(args.out, args.sample, rig=args.rig, model=args.model,
                              resolution=args.resolution, binning=args.binning, seed=args.seed, sensor=sensor,
-                             device=torch_device(args.torch_device), decode=args.decode):
+                             device=torch_device(args.torch_device), decode=args.decode,
+                             true_rig=args.true_rig, rig_file=args.rig_file):
         per_image = ev.message.startswith(("image ", "reading image"))
         if not per_image or ev.done == ev.total or ev.done % 100 == 0:
             print(f"[{ev.stage}] {ev.done}/{ev.total} {ev.message}", flush=True)
     from pipeline.demo import read_report
 
     rep = read_report(f"{args.out}/report.json")
+    believed, true = rep["rig_file"], rep["true_rig"]
+    print(f"rig file {believed['name']!r} ({believed['path']}, hash {believed['hash'][:12]}); true rig "
+          f"{true['name']!r} ({true['path']}, hash {true['hash'][:12]})")
     print(f"reconstruction: PSNR {rep['psnr_db_mean']:.2f} dB, SSIM {rep['ssim_mean']:.4f}; "
           f"OLAT fit: PSNR {rep['olat']['psnr_db_mean']:.2f} dB, SSIM {rep['olat']['ssim_mean']:.4f}; "
           f"{rep['seconds']['total']:.0f} s")

@@ -18,7 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "real mirror stage is not wired in yet)")
     s.add_argument("--true-rig", default="perturbed:0",
                    help="virtual: the rig the virtual devices really have: perturbed:SEED (the nominal "
-                   "rig, LEDs moved 1-2 mm, tilted 1.5-2.5°, Ψ = cos^k, k in [0.3, 2]) or a rig file")
+                   "rig, LEDs moved 1-2 mm, tilted 1.5-2.5°, Ψ = cos^k, k in [0.3, 2], power ±5 %%) or a "
+                   "rig file")
     s.add_argument("--every", type=int, default=1, help="calibrate every N-th LED (default all)")
     s.add_argument("--board", help="calibrate only this board's LEDs")
     s.add_argument("--scale", type=int, default=2, help="virtual: mirror photographs at this x the rig "
@@ -33,24 +34,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(func=run)
 
 
-def _true_rig(text: str, nominal):  # type: ignore[no-untyped-def]
-    from pipeline.calibration.led_geometry import perturbed_rig
-    from pipeline.errors import LumistageError
-    from pipeline.physics.rig import load_rig
-
-    if text.startswith("perturbed"):
-        _, _, seed = text.partition(":")
-        try:
-            return perturbed_rig(nominal, int(seed or "0"))
-        except ValueError:
-            raise LumistageError(f"--true-rig {text!r}: expected perturbed:SEED or a rig file") from None
-    return load_rig(text)
-
-
 def run(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
+    from pipeline.calibration.led_geometry import true_rig_from_spec
     from pipeline.calibration.led_virtual import figures, run_virtual, select_leds
     from pipeline.errors import LumistageError
     from pipeline.physics.rig import load_rig, save_rig_dict
@@ -59,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
         raise LumistageError("calibrate led-geometry: only --virtual captures are implemented; a real rig "
                              "needs its mirror stage poses (docs/calibration.md)")
     nominal = load_rig(args.rig)
-    true_rig = _true_rig(args.true_rig, nominal)
+    true_rig = true_rig_from_spec(args.true_rig, nominal)
     leds = select_leds(nominal, args.every, args.board)
     print(f"calibrating {len(leds)} of {nominal.num_leds} LEDs of {nominal.name!r} "
           f"(true rig: {args.true_rig})")

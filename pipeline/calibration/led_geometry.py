@@ -243,3 +243,30 @@ def perturbed_rig(nominal: Rig, seed: int) -> Rig:
     doc = led_list_document(nominal, pos, nrm, nominal.power_rgb * factor, profiles,
                             f"{nominal.name} perturbed (seed {seed}): the true rig of a virtual calibration")
     return rig_from_dict(doc, f"<{nominal.name} perturbed, seed {seed}>")
+
+
+def true_rig_from_spec(spec: str, nominal: Rig) -> Rig:
+    """The rig a virtual run's devices really have, from ``perturbed:SEED`` or a rig name/file.
+
+    Shared by ``calibrate led-geometry`` and ``demo``: the virtual controller and camera light
+    and render with this rig while the calibration or the reconstruction believes ``nominal``
+    (or a rig file), so it must drive the same LEDs.
+    """
+    from pipeline.physics.rig import load_rig
+
+    text = spec.strip()
+    if text.startswith("perturbed"):
+        head, _, seed = text.partition(":")
+        try:
+            if head != "perturbed":
+                raise ValueError(head)
+            rig = perturbed_rig(nominal, int(seed or "0"))
+        except ValueError:
+            raise LumistageError(f"--true-rig {spec!r}: expected perturbed:SEED (SEED an integer >= 0) "
+                                 "or a rig file") from None
+    else:
+        rig = load_rig(text)
+    if rig.num_leds != nominal.num_leds:
+        raise LumistageError(f"--true-rig {spec!r}: rig {rig.name!r} has {rig.num_leds} LEDs, rig "
+                             f"{nominal.name!r} {nominal.num_leds}; a true rig must drive the same LEDs")
+    return rig

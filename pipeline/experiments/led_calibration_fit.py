@@ -16,7 +16,7 @@ import numpy as np
 
 
 def main(argv: list[str] | None = None) -> int:
-    from pipeline.calibration.led_geometry import perturbed_rig
+    from pipeline.calibration.led_geometry import true_rig_from_spec
     from pipeline.fit.fitter import fit_lumitexels
     from pipeline.fit.metrics import parameter_errors, summary
     from pipeline.fit.synthetic import synthetic_set
@@ -30,8 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     nominal = load_rig(args.rig)
-    true_rig = (perturbed_rig(nominal, int(args.true_rig.partition(":")[2] or 0))
-                if args.true_rig.startswith("perturbed") else load_rig(args.true_rig))
+    true_rig = true_rig_from_spec(args.true_rig, nominal)
     data = synthetic_set(true_rig, args.points, seed=args.seed)
     vis = data.visible
     out = {}
