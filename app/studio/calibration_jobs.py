@@ -190,8 +190,8 @@ def led_geometry_job(token, nominal, client, virtual, cal_dir: Path, every: int 
     run_virtual = need_attr(virtual_mod, "run_virtual", "LED geometry calibration")
     select_leds = need_attr(virtual_mod, "select_leds", "LED geometry calibration")
     figures = need_attr(virtual_mod, "figures", "LED geometry calibration")
-    true_rig = need_attr(virtual_mod, "true_rig_from_text", "LED geometry calibration")(true_rig_text,
-                                                                                        nominal)
+    true_rig = need_attr("pipeline.calibration.led_geometry", "true_rig_from_spec",
+                         "LED geometry calibration")(true_rig_text, nominal)
     report = "pipeline.calibration.led_report"
     rig_mod = "pipeline.physics.rig"
     t0 = time.monotonic()

@@ -30,20 +30,6 @@ def select_leds(rig: Rig, every: int = 1, board: str | None = None) -> np.ndarra
     return idx[::every]
 
 
-def true_rig_from_text(text: str, nominal: Rig) -> Rig:
-    """The rig the virtual devices really have: ``perturbed:SEED`` of ``nominal``, or a rig file."""
-    from pipeline.calibration.led_geometry import perturbed_rig
-    from pipeline.physics.rig import load_rig
-
-    if text.startswith("perturbed"):
-        _, _, seed = text.partition(":")
-        try:
-            return perturbed_rig(nominal, int(seed or "0"))
-        except ValueError:
-            raise LumistageError(f"true rig {text!r}: expected perturbed:SEED or a rig file") from None
-    return load_rig(text)
-
-
 def run_virtual(nominal: Rig, true_rig: Rig, leds: np.ndarray, *, scale: int = 2, binning: int = 1,
                 seed: int = 0, albedo: float = 0.8, patch_frames: int = 4, mirror_photometry: bool = True,
                 client: Any = None, led_state: Callable[[], np.ndarray] | None = None
