@@ -204,10 +204,10 @@ def test_a_frame_drawn_in_bands_is_the_whole_frame(gl, maps, surface):
 
 
 def test_bands_follow_the_last_frames_cost():
-    from widgets.banded_render import BAND_BUDGET_S, MAX_BANDS, bands_for
+    from widgets.banded_render import BAND_BUDGET_S, MAX_BANDS, MIN_BANDS, bands_for
 
     assert bands_for(None, 600) == 8
-    assert bands_for(0.5 * BAND_BUDGET_S, 600) == 1
+    assert bands_for(0.5 * BAND_BUDGET_S, 600) == MIN_BANDS  # the next frame may cost more
     assert bands_for(10.5 * BAND_BUDGET_S, 600) == 11
     assert bands_for(100.0, 600) == MAX_BANDS
     assert bands_for(100.0, 3) == 3  # never more bands than rows

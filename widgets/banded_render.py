@@ -23,11 +23,14 @@ BAND_BUDGET_S = 0.02  # one band's draw and read-back: well under the studio's 1
 MAX_BANDS = 32
 
 
+MIN_BANDS = 4  # a frame may cost several times the last one (another surface, an environment)
+
+
 def bands_for(frame_seconds: float | None, height: int) -> int:
     """How many bands a frame that took ``frame_seconds`` last time needs (None: unknown, 8)."""
     if frame_seconds is None:
         return min(8, max(1, height))
-    return max(1, min(MAX_BANDS, height, math.ceil(frame_seconds / BAND_BUDGET_S)))
+    return max(1, min(height, max(MIN_BANDS, min(MAX_BANDS, math.ceil(frame_seconds / BAND_BUDGET_S)))))
 
 
 class BandedFrame:

@@ -377,9 +377,13 @@ class RelightImageView(_RelightControls, QWidget):
 
         self._drop_pending()
         size = self._frame_size()
+        last = self._frame_key
+        # another surface or environment costs another time: the last frame's says nothing
+        known = last is not None and (last[6], last[8]) == (key[6], key[8])
+        bands = bands_for(self._frame_seconds if known else None, size[1])
         try:
             self._pending = BandedFrame(self._prepared_renderer(), size, self._camera, self._exposure,
-                                        self._tone, bands_for(self._frame_seconds, size[1]))
+                                        self._tone, bands)
         except Exception as exc:
             self._gl_failed(exc)
             return
