@@ -474,7 +474,9 @@ def _fit_chunk(plan: FitSpec, meas: np.ndarray, positions: np.ndarray, device: s
     from pipeline.fit import fit_lumitexels
     from pipeline.fit.flags import FitFlags
     from pipeline.fit.lm import LmSettings
+    from pipeline.fit.model import point_geometry
     from pipeline.fit.refine import refine_with_measurements
+    from pipeline.physics.lumitexel import RigTensors
 
     calibrated = _calibrated(plan, meas, device)
     lum = _lumitexels(plan, calibrated)
@@ -486,7 +488,15 @@ def _fit_chunk(plan: FitSpec, meas: np.ndarray, positions: np.ndarray, device: s
         starved = np.count_nonzero(weights > 0, axis=1) < min(MIN_USABLE_MEASUREMENTS, weights.shape[1])
         weights = np.where(starved[:, None], np.float32(1), weights)
     olat_weights = weights if plan.model is None else None  # an OLAT lumitexel is its measurements
-    fit = fit_lumitexels(plan.fit_rig, lum, positions, device=device, cancel=cancel, weights=olat_weights)
+    # the chunk's geometry against every LED, once: the fit, the refinement and the confidence
+    # all take it (each computed its own, 11 % of a kang2018 chunk)
+    geo = point_geometry(RigTensors.from_rig(plan.fit_rig, device, torch.float32),
+                         torch.as_tensor(np.asarray(positions, np.float32), device=device))
+    refined = plan.model is not None and plan.refine
+    # with the refinement to follow, the decoded lumitexel's fit stops at the coarse LEDs
+    # (docs/fitting.md, "Coarse to fine"): the refinement on all LEDs continues from there
+    fit = fit_lumitexels(plan.fit_rig, lum, positions, device=device, cancel=cancel, weights=olat_weights,
+                         geometry=geo, fine_lm=not refined)
     if lost is not None:
         fit.flags[lost] |= np.uint32(FitFlags.MEASUREMENTS_LOST)
     if plan.model is not None and (plan.refine or plan.decode != "rgb"):
@@ -495,10 +505,11 @@ def _fit_chunk(plan: FitSpec, meas: np.ndarray, positions: np.ndarray, device: s
         settings = None if plan.refine else LmSettings(max_iterations=0)
         fit = refine_with_measurements(plan.fit_rig, fit, calibrated, plan.model.patterns_quantized(),
                                        positions, device=device, noise=plan.noise if plan.refine else 0.0,
-                                       settings=settings, cancel=cancel, weights=weights)
+                                       settings=settings, cancel=cancel, weights=weights, geometry=geo)
     arrays = _albedos_in_range({k: np.asarray(getattr(fit, k)) for k in _FIT_FIELDS})
     t = time.perf_counter()
-    arrays.update(_confidence(plan, fit, calibrated, positions, device))
+    arrays.update(_confidence(plan, fit, calibrated, positions, device, geo))
+    del geo
     # the uncertainty's cost, shared over the chunk's pixels: sums right wherever chunks ran
     arrays["confidence_s"] = np.full(len(positions), (time.perf_counter() - t) / max(1, len(positions)))
     return arrays
@@ -519,18 +530,18 @@ def _albedos_in_range(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return arrays
 
 
-def _confidence(plan: FitSpec, fit: Any, calibrated: torch.Tensor, positions: np.ndarray, device: str
-                ) -> dict[str, np.ndarray]:
+def _confidence(plan: FitSpec, fit: Any, calibrated: torch.Tensor, positions: np.ndarray, device: str,
+                geometry: Any = None) -> dict[str, np.ndarray]:
     """Uncertainty of each point's fit given the photographs (pipeline.fit.confidence): in the
     space of the measurements themselves, the patterns' values (OLAT: the lumitexel)."""
     from pipeline.fit.confidence import parameter_uncertainty
 
     if plan.model is None:
         values = parameter_uncertainty(plan.fit_rig, fit, calibrated * plan.scale, positions, None,
-                                       plan.noise, device)
+                                       plan.noise, device, geometry)
     else:
         values = parameter_uncertainty(plan.fit_rig, fit, calibrated, positions,
-                                       plan.model.patterns_quantized(), plan.noise, device)
+                                       plan.model.patterns_quantized(), plan.noise, device, geometry)
     return values
 
 

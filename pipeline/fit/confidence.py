@@ -30,7 +30,7 @@ import torch
 from pipeline.fit import kernels
 from pipeline.fit.fitter import FitResult
 from pipeline.fit.flags import FitFlags
-from pipeline.fit.model import NUM_PARAMS, evaluate, point_geometry
+from pipeline.fit.model import NUM_PARAMS, PointGeometry, evaluate, point_geometry
 from pipeline.fit.problem import project, solve_albedo
 from pipeline.fit.start import frame_from
 from pipeline.physics.lumitexel import RigTensors
@@ -45,12 +45,14 @@ _UNFITTED = int(FitFlags.DARK | FitFlags.FEW_SAMPLES | FitFlags.INVALID_INPUT)
 
 def parameter_uncertainty(rig: Rig, fit: FitResult, measurements: torch.Tensor | np.ndarray,
                           positions: torch.Tensor | np.ndarray, projection: torch.Tensor | None = None,
-                          noise: float = 0.01, device: str = "cpu") -> dict[str, np.ndarray]:
+                          noise: float = 0.01, device: str = "cpu", geometry: PointGeometry | None = None
+                          ) -> dict[str, np.ndarray]:
     """Standard deviations (N,) of each point's parameters, keyed by FIELDS.
 
     ``measurements`` (N, 3, k): what was fitted, per RGB channel (the grey mean is used, as
     the fit uses it); with ``projection`` (k, c) they are photograph values ``W m``, without
-    it lumitexels (k = c).
+    it lumitexels (k = c). ``geometry``: ``point_geometry`` of ``positions`` (float32, on
+    ``device``) when the caller has it already.
     """
     dt = torch.float32
     y_rgb = torch.as_tensor(measurements, dtype=dt, device=device)
@@ -66,7 +68,8 @@ def parameter_uncertainty(rig: Rig, fit: FitResult, measurements: torch.Tensor |
         for s in range(0, n, step):
             sl = slice(s, min(n, s + step))
             gauss_newton = _compiled_jtj if compiled else _torch_jtj
-            jtj, cost = gauss_newton(rig_t, fit, sl, pos[sl], y[sl], proj, device)
+            geo = point_geometry(rig_t, pos[sl]) if geometry is None else geometry.part(sl)
+            jtj, cost = gauss_newton(geo, fit, sl, y[sl], proj, device)
             cov = _covariance(jtj, cost, y[sl], noise)
             normal = torch.sqrt(torch.clamp(cov[:, 0, 0] + cov[:, 1, 1], min=0.0))
             values = (torch.rad2deg(normal), torch.rad2deg(torch.sqrt(torch.clamp(cov[:, 2, 2], min=0.0))),
@@ -91,11 +94,10 @@ def _frames(fit: FitResult, sl: slice, device: str, dtype: torch.dtype
     return frame, ax, ay
 
 
-def _torch_jtj(rig_t: RigTensors, fit: FitResult, sl: slice, pos: torch.Tensor, y: torch.Tensor,
+def _torch_jtj(geo: PointGeometry, fit: FitResult, sl: slice, y: torch.Tensor,
                proj: torch.Tensor | None, device: str) -> tuple[torch.Tensor, torch.Tensor]:
     """JᵀJ (n, 7, 7) float64 and the cost (n,) of the points ``sl`` of ``fit``, by the torch model."""
-    geo = point_geometry(rig_t, pos)
-    frame, ax, ay = _frames(fit, sl, device, pos.dtype)
+    frame, ax, ay = _frames(fit, sl, device, y.dtype)
     rd, rs, cost = solve_albedo(project(evaluate(geo, frame, ax, ay), proj), y)  # grey, as LM fits
     jac = project(evaluate(geo, frame, ax, ay, rd, rs), proj).jac
     assert jac is not None
@@ -103,13 +105,12 @@ def _torch_jtj(rig_t: RigTensors, fit: FitResult, sl: slice, pos: torch.Tensor, 
     return torch.bmm(j, j.transpose(1, 2)), cost.to(torch.float64)
 
 
-def _compiled_jtj(rig_t: RigTensors, fit: FitResult, sl: slice, pos: torch.Tensor, y: torch.Tensor,
+def _compiled_jtj(geo: PointGeometry, fit: FitResult, sl: slice, y: torch.Tensor,
                   proj: torch.Tensor | None, device: str) -> tuple[torch.Tensor, torch.Tensor]:
     """The same by the compiled LM's normal equations (confidence_kernel.jtj_points), threaded."""
     from pipeline.fit.confidence_kernel import jtj_points
     from pipeline.fit.engines.compiled import projection_for_kernels
 
-    geo = point_geometry(rig_t, pos)
     arrays = geo.kernel_arrays()
     frame, ax, ay = _frames(fit, sl, "cpu", torch.float64)
     frames = frame.contiguous().numpy()

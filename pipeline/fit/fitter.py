@@ -154,12 +154,16 @@ def _slices(n: int, num_leds: int) -> list[slice]:
 
 def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor,
                settings: LmSettings, saturation: float | None, cancel: Callable[[], bool] | None,
-               coarse: torch.Tensor | None = None, given: torch.Tensor | None = None) -> FitResult:
+               coarse: torch.Tensor | None = None, given: torch.Tensor | None = None,
+               geometry: PointGeometry | None = None, fine_lm: bool = True) -> FitResult:
     n_pts, dt, dev = rgb.shape[0], rgb.dtype, rgb.device
     weight, saturated, invalid = _entry_weights(rgb, saturation, given)
-    rgb = torch.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0) * weight.unsqueeze(1)
+    everything = bool((weight == 1).all())
+    if not everything:  # entries left out: zero them (the common all-ones case skips the copy)
+        rgb = torch.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0) * weight.unsqueeze(1)
     grey = rgb.mean(dim=1)
-    geo = point_geometry(rig_t, pos, weight)
+    # the caller's unweighted geometry is this chunk's as it stands when every entry counts
+    geo = geometry if geometry is not None and everything else point_geometry(rig_t, pos, weight)
     flags = torch.zeros(n_pts, dtype=torch.int64, device=dev)
     flags[saturated] |= int(FitFlags.SATURATED)
     flags[invalid] |= int(FitFlags.INVALID_INPUT)
@@ -181,7 +185,7 @@ def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: tor
     if fit_idx.numel():
         sub_geo = geo.select(fit_idx) if fit_idx.numel() < n_pts else geo
         sub_y = grey[fit_idx]
-        state = _fit_grey(engine, sub_geo, sub_y, settings, cancel, coarse)
+        state = _fit_grey(engine, sub_geo, sub_y, settings, cancel, coarse, fine_lm)
         del sub_geo
         frame[fit_idx] = state.frame
         ax[fit_idx] = torch.exp(state.log_ax)
@@ -220,20 +224,22 @@ def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: tor
 
 
 def _fit_grey(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
-              cancel: Callable[[], bool] | None, coarse: torch.Tensor | None = None) -> LmState:
+              cancel: Callable[[], bool] | None, coarse: torch.Tensor | None = None,
+              fine_lm: bool = True) -> LmState:
     """LM from the best start; points left with a poor fit retry from their other starts.
 
     With ``coarse`` (LED indices), starts and LM run first on those LEDs only, and LM on
-    all LEDs continues from the coarse result: most iterations then cost a quarter. The
-    retries go the same way.
+    all LEDs continues from the coarse result (unless ``fine_lm`` is False: then the coarse
+    result, with albedos and cost on all LEDs, is the answer): most iterations then cost a
+    quarter. The retries go the same way.
     """
     if coarse is None:
         starts = ranked_starts(geo, y, settings, engine=engine)
         state = levenberg_marquardt(geo, y, starts[0], settings, cancel, engine=engine)
         return _retry_poor(engine, geo, y, state, starts[1:], settings, cancel, None)
     cstarts = ranked_starts(geo.leds(coarse), y[:, coarse], settings, engine=engine)
-    state = _coarse_to_fine(engine, geo, y, cstarts[0], settings, cancel, coarse)
-    return _retry_poor(engine, geo, y, state, cstarts[1:], settings, cancel, coarse)
+    state = _coarse_to_fine(engine, geo, y, cstarts[0], settings, cancel, coarse, fine_lm)
+    return _retry_poor(engine, geo, y, state, cstarts[1:], settings, cancel, coarse, fine_lm)
 
 
 def _on_all_leds(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, coarse_state: LmState) -> LmState:
@@ -255,17 +261,21 @@ def first_start(rig: Rig, geo: PointGeometry, y: torch.Tensor, settings: LmSetti
 
 
 def _coarse_to_fine(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, start: LmState,
-                    settings: LmSettings, cancel: Callable[[], bool] | None, coarse: torch.Tensor) -> LmState:
-    """LM on the coarse LEDs from ``start`` (a coarse state), then on all LEDs."""
+                    settings: LmSettings, cancel: Callable[[], bool] | None, coarse: torch.Tensor,
+                    fine_lm: bool = True) -> LmState:
+    """LM on the coarse LEDs from ``start`` (a coarse state), then (``fine_lm``) on all LEDs."""
     cs = levenberg_marquardt(geo.leds(coarse), y[:, coarse], start, settings, cancel, engine=engine)
     state = _on_all_leds(engine, geo, y, cs)
     state.iterations = cs.iterations
+    if not fine_lm:
+        state.converged = cs.converged
+        return state
     return levenberg_marquardt(geo, y, state, settings, cancel, engine=engine)
 
 
 def _retry_poor(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, state: LmState,
                 alternatives: list[LmState], settings: LmSettings, cancel: Callable[[], bool] | None,
-                coarse: torch.Tensor | None) -> LmState:
+                coarse: torch.Tensor | None, fine_lm: bool = True) -> LmState:
     """Points whose fit is poor try every alternative start; each keeps its best result."""
     norm = torch.linalg.vector_norm(y, dim=-1)
     rel = torch.sqrt(state.cost) / torch.clamp(norm, min=1e-30)
@@ -290,7 +300,9 @@ def _retry_poor(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, state: L
         pick = torch.argmin(lifted.cost.view(k, m), dim=0) * m + torch.arange(m, device=y.device)
         best_alt = lifted.take(pick)
         best_alt.iterations = cs.iterations[pick]
-        cand = levenberg_marquardt(geo.select(retry), y[retry], best_alt, settings, cancel, engine=engine)
+        best_alt.converged = cs.converged[pick]
+        cand = (levenberg_marquardt(geo.select(retry), y[retry], best_alt, settings, cancel, engine=engine)
+                if fine_lm else best_alt)
         k = 1
     best = state.take(retry)
     for j in range(k):
@@ -349,6 +361,8 @@ def fit_lumitexels(
     saturation: float | None = None,
     dtype: torch.dtype = torch.float32,
     weights: np.ndarray | torch.Tensor | None = None,
+    geometry: PointGeometry | None = None,
+    fine_lm: bool = True,
 ) -> FitResult:
     """Fit every lumitexel (N, c) grey or (N, 3, c) RGB seen at ``positions`` (N, 3) mm.
 
@@ -358,6 +372,14 @@ def fit_lumitexels(
     lobe-tail ambiguities of noise-free data further, see docs/fitting.md).
     ``weights`` (N, c) in [0, 1]: the capture's weight of each entry (0: saturated, left out
     and the point flagged SATURATED; a fraction: down-weighted).
+    ``geometry``: ``point_geometry`` of ``positions`` on ``device`` in ``dtype`` (unweighted),
+    when the caller has it already (a reconstruction shares it with the refinement and the
+    confidence); it is used wherever every entry of a point counts.
+    ``fine_lm``: on coarse-to-fine rigs, continue LM on all LEDs after the coarse LEDs (the
+    paper's fit of the whole lumitexel). False stops at the coarse LEDs' solution (albedos,
+    colour, residual and flags are still of all LEDs): for a caller that refines every point
+    on all LEDs afterwards (reconstruction, pipeline.fit.refine), where the fine stage's fit to
+    the decoder's errors is undone anyway (docs/fitting.md).
     Raises CancelledError when ``cancel()`` turns true.
     """
     lum = _as_tensor(lumitexels, "lumitexels")
@@ -373,6 +395,9 @@ def fit_lumitexels(
     given = None if weights is None else _as_tensor(weights, "weights")
     if given is not None and tuple(given.shape) != (n, rig.num_leds):
         raise LumistageError(f"weights: shape {tuple(given.shape)} must be ({n}, {rig.num_leds})")
+    if geometry is not None and (len(geometry) != n or geometry.led_factor.shape[1] != rig.num_leds):
+        raise LumistageError(f"geometry: {len(geometry)} points x {geometry.led_factor.shape[1]} LEDs, "
+                             f"but the fit has {n} x {rig.num_leds}")
     parts = []
     for start in range(0, n, step):
         if cancel is not None and cancel():
@@ -382,8 +407,9 @@ def fit_lumitexels(
         rgb = rgb.unsqueeze(1) if rgb.ndim == 2 else rgb
         w = None if given is None else given[sl].to(device=device, dtype=dtype)
         with torch.no_grad():
+            geo = None if geometry is None else geometry.part(sl)
             parts.append(_fit_chunk(engine, rig_t, rgb, pos[sl].to(device=device, dtype=dtype),
-                                    settings, saturation, cancel, coarse, w))
+                                    settings, saturation, cancel, coarse, w, geo, fine_lm))
         if progress is not None:
             progress(sl.stop, n)
     if not parts:

@@ -26,7 +26,7 @@ from pipeline.fit.engines import select_engine
 from pipeline.fit.fitter import FitResult, canonical, check_positions, colour_albedo
 from pipeline.fit.flags import FitFlags
 from pipeline.fit.lm import LmSettings, initial_state, levenberg_marquardt
-from pipeline.fit.model import evaluate, point_geometry
+from pipeline.fit.model import PointGeometry, evaluate, point_geometry
 from pipeline.fit.problem import project
 from pipeline.fit.start import frame_from
 from pipeline.physics.lumitexel import RigTensors
@@ -51,6 +51,7 @@ def refine_with_measurements(
     settings: LmSettings | None = None,
     cancel: Callable[[], bool] | None = None,
     weights: np.ndarray | None = None,
+    geometry: PointGeometry | None = None,
 ) -> FitResult:
     """``fit`` (N points) refined against ``measurements`` (N, 3, k) = patterns (k, c) @ lumitexel.
 
@@ -61,7 +62,8 @@ def refine_with_measurements(
     ``noise``: the relative noise of the measurements; a point stops once its relative
     grey residual is at or below it (docs/reconstruction.md). Points flagged DARK,
     FEW_SAMPLES or INVALID_INPUT keep their fit. ``residual`` of the result is the relative
-    RGB residual of the measurements.
+    RGB residual of the measurements. ``geometry``: ``point_geometry`` of ``positions``
+    (float32, on ``device``) when the caller has it already.
     """
     if not 0.0 <= noise < 1.0:
         raise ValueError(f"noise must be in [0, 1), got {noise}")
@@ -73,13 +75,15 @@ def refine_with_measurements(
         raise ValueError(f"measurements: shape {tuple(b.shape)} must be (N, 3, {patterns.shape[0]})")
     pos = torch.as_tensor(positions, dtype=dt, device=device)
     check_positions(pos, len(fit), "the fit")
+    if geometry is not None and len(geometry) != len(fit):
+        raise ValueError(f"geometry: {len(geometry)} points, but the fit has {len(fit)}")
     proj = patterns.to(device=device, dtype=dt)
     idx = np.flatnonzero((fit.flags & _SKIP) == 0)
     out = fit.take(np.arange(len(fit)))
     if idx.size == 0:
         return out
     if weights is None:
-        _refine_group(rig, fit, out, idx, b, proj, pos, device, settings, cancel)
+        _refine_group(rig, fit, out, idx, b, proj, pos, device, settings, cancel, geometry)
         return out
     w = np.asarray(weights, np.float32)
     if w.shape != (len(fit), proj.shape[0]):
@@ -93,17 +97,22 @@ def refine_with_measurements(
         wk = torch.as_tensor(row[keep], dtype=dt, device=device)
         sel = torch.as_tensor(keep, device=device)
         _refine_group(rig, fit, out, members, b[:, :, sel] * wk, proj[sel] * wk[:, None], pos, device,
-                      settings, cancel)
+                      settings, cancel, geometry)
     return out
 
 
 def _refine_group(rig: Rig, fit: FitResult, out: FitResult, idx: np.ndarray, b: torch.Tensor,
                   proj: torch.Tensor, pos: torch.Tensor, device: str, settings: LmSettings,
-                  cancel: Callable[[], bool] | None) -> None:
+                  cancel: Callable[[], bool] | None, geometry: PointGeometry | None = None) -> None:
     """Refine the points ``idx`` of ``fit`` against measurements ``b`` through ``proj``, into ``out``."""
     sel = torch.as_tensor(idx, device=device)
     dt = b.dtype
-    geo = point_geometry(RigTensors.from_rig(rig, device, dt), pos[sel])
+    if geometry is None:
+        geo = point_geometry(RigTensors.from_rig(rig, device, dt), pos[sel])
+    elif idx.size == len(geometry):  # every point (idx is sorted and unique): no copy
+        geo = geometry
+    else:
+        geo = geometry.select(sel)
     frame = frame_from(torch.as_tensor(fit.normal[idx], device=device),
                        torch.as_tensor(fit.tangent[idx], device=device))
     ax = torch.as_tensor(fit.alpha_x[idx], device=device).clamp(settings.alpha_min, settings.alpha_max)
