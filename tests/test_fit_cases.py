@@ -101,10 +101,8 @@ def test_grey_input_gives_equal_channels_and_swapped_alphas_canonical(mini_rig) 
 
 
 def test_progress_and_cancel(mini_rig, monkeypatch: pytest.MonkeyPatch) -> None:
-    import pipeline.fit.fitter as fitter
     from pipeline.fit.engines import BatchedTorchEngine, CompiledCpuEngine
 
-    monkeypatch.setattr(fitter, "CHUNK_ELEMENTS", 640 * 16)  # chunks of 16 points
     for engine in (CompiledCpuEngine, BatchedTorchEngine):
         monkeypatch.setattr(engine, "chunk_elements", 640 * 16)
     m, pos = _render(mini_rig, [[0, 0, 1]] * 40, [[1, 0, 0]] * 40, [0.5] * 40, [0.5] * 40,
@@ -182,3 +180,25 @@ def test_large_rigs_fit_coarse_to_fine_with_the_same_result(gt_rig, mini_rig, mo
     ang = np.degrees(np.arccos(np.clip(np.sum(coarse.normal * full.normal, -1), -1, 1)))
     assert np.median(ang) < 1e-3 and np.median(np.abs(coarse.alpha_x / full.alpha_x - 1)) < 1e-3
     assert np.median(coarse.residual) < 1e-5 and np.median(full.residual) < 1e-5
+
+
+def test_shared_geometry_and_coarse_only_lm(gt_rig) -> None:
+    """A caller's geometry gives the same fit; fine_lm=False stops at the coarse LEDs' solution,
+    which on noise-free data is the same minimum; a geometry of other points is refused."""
+    from pipeline.fit.model import point_geometry
+    from pipeline.fit.synthetic import synthetic_set
+    from pipeline.physics.lumitexel import RigTensors
+
+    data = synthetic_set(gt_rig, 40, seed=6)
+    lum, pos = data.lumitexels[data.visible], data.positions[data.visible]
+    geo = point_geometry(RigTensors.from_rig(gt_rig), torch.as_tensor(np.asarray(pos, np.float32)))
+    own = fit_lumitexels(gt_rig, lum, pos)
+    shared = fit_lumitexels(gt_rig, lum, pos, geometry=geo)
+    for k, v in own.arrays().items():
+        assert np.array_equal(v, getattr(shared, k)), k
+    coarse = fit_lumitexels(gt_rig, lum, pos, geometry=geo, fine_lm=False)
+    ang = np.degrees(np.arccos(np.clip(np.sum(coarse.normal * own.normal, -1), -1, 1)))
+    assert np.median(ang) < 0.05 and np.median(np.abs(coarse.alpha_x / own.alpha_x - 1)) < 0.01
+    assert np.all(coarse.iterations <= own.iterations)  # the fine stage's iterations are not spent
+    with pytest.raises(LumistageError, match="geometry"):
+        fit_lumitexels(gt_rig, lum[:-1], pos[:-1], geometry=geo)

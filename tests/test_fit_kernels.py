@@ -241,3 +241,37 @@ def test_refinement_agrees_with_and_without_kernels(mini_rig, monkeypatch: pytes
     assert np.mean(fused.iterations - start.iterations) > 1  # it did refine
     cos = np.clip(np.sum(fused.normal * plain.normal, axis=1), -1, 1)
     assert np.median(np.degrees(np.arccos(cos))) < 0.5
+
+
+@pytest.mark.parametrize("projected", [False, True])
+def test_compiled_colour_pass_matches_torch(mini_rig, projected: bool) -> None:
+    """colour_kernel.colour_points (float64 Gram entries) against the torch model's colour NNLS,
+    residual, ‖Ms‖ and lobe test, for lumitexels and for measurements W m, incl. back-facing normals."""
+    from pipeline.fit.engines import BatchedTorchEngine
+
+    geo, frame, p, _ = _problem(mini_rig, 40, torch.float32, seed=11)
+    gen = torch.Generator().manual_seed(12)
+    w = torch.rand(16, mini_rig.num_leds, generator=gen) if projected else None
+    terms = project(evaluate(geo, frame, p.alpha_x, p.alpha_y), w)
+    # targets near a real fit (so the albedos are interior) plus noise, three channels
+    base = p.rho_d[:, None] * terms.md + p.rho_s[:, None] * terms.ms
+    rgb = torch.stack([base * s for s in (0.7, 1.0, 1.3)], dim=1)
+    rgb = rgb + 0.02 * rgb.abs().amax(dim=-1, keepdim=True) * torch.rand(rgb.shape, generator=gen)
+    got = CompiledCpuEngine().colour_fit(geo, rgb, frame, p.alpha_x, p.alpha_y, w)
+    # the reference in float64 of the same float32 inputs (the kernel sums in float64)
+    import dataclasses
+
+    geo64 = type(geo)(*(getattr(geo, f.name).double() for f in dataclasses.fields(geo)))
+    ref = BatchedTorchEngine().colour_fit(geo64, rgb.double(), frame.double(), p.alpha_x.double(),
+                                          p.alpha_y.double(), None if w is None else w.double())
+    for name in ("rho_d", "rho_s", "residual", "spec_norm"):
+        a, b = getattr(got, name).double(), getattr(ref, name)
+        assert a.shape == b.shape, name
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6 * float(b.abs().max()) + 1e-12), name
+    if projected:
+        assert got.lobe_s_min is None and ref.lobe_s_min is None
+    else:
+        assert got.lobe_s_min is not None and ref.lobe_s_min is not None
+        finite = torch.isfinite(ref.lobe_s_min)
+        assert torch.equal(torch.isfinite(got.lobe_s_min), finite)
+        assert torch.allclose(got.lobe_s_min[finite].double(), ref.lobe_s_min[finite], rtol=1e-5)

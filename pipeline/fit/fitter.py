@@ -19,17 +19,16 @@ import torch
 
 from pipeline.errors import CancelledError, LumistageError
 from pipeline.fit.engines import FitEngine, select_engine
+from pipeline.fit.engines.base import ColourFit
 from pipeline.fit.flags import FitFlags
 from pipeline.fit.lm import LmSettings, LmState, initial_state, levenberg_marquardt
-from pipeline.fit.model import PointGeometry, Terms, evaluate, point_geometry
-from pipeline.fit.nnls import gram, nnls2
+from pipeline.fit.model import PointGeometry, point_geometry
+from pipeline.fit.problem import colour_albedo  # noqa: F401  (re-exported: the fitter's colour NNLS)
 from pipeline.fit.start import frame_from, ranked_starts
 from pipeline.physics.lumitexel import RigTensors
 from pipeline.physics.rig import Rig
 
 DEFAULT_ALPHA = 0.1  # roughness reported for points that are not fitted (DARK, FEW_SAMPLES)
-# points x LEDs evaluated at once by the torch model in the colour pass: ~200 MB of temporaries
-CHUNK_ELEMENTS = 1 << 20
 DARK_RATIO = 1e-3  # darker than a flat ρd = 0.001 diffuse point at the same place: DARK
 NO_SPECULAR_SHARE = 1e-3
 GRAZING_COS = 0.1
@@ -146,12 +145,6 @@ def canonical(frame: torch.Tensor, ax: torch.Tensor, ay: torch.Tensor
     return n, t, torch.maximum(ax, ay), torch.minimum(ax, ay)
 
 
-def _slices(n: int, num_leds: int) -> list[slice]:
-    """Point ranges small enough for the torch model's temporaries (CHUNK_ELEMENTS)."""
-    step = max(16, CHUNK_ELEMENTS // num_leds)
-    return [slice(a, min(n, a + step)) for a in range(0, n, step)]
-
-
 def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor,
                settings: LmSettings, saturation: float | None, cancel: Callable[[], bool] | None,
                coarse: torch.Tensor | None = None, given: torch.Tensor | None = None,
@@ -195,18 +188,13 @@ def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: tor
         not_conv[fit_idx] = ~state.converged
         flags[not_conv] |= int(FitFlags.NOT_CONVERGED)
 
-    # the torch model's colour pass in slices: a fused-kernel chunk holds up to 4x more points
-    rho_d = torch.empty(n_pts, rgb.shape[1], dtype=dt, device=dev)
-    rho_s, residual = torch.empty_like(rho_d), torch.empty(n_pts, dtype=dt, device=dev)
-    for sl in _slices(n_pts, rgb.shape[-1]):
-        part = geo.part(sl)
-        terms = evaluate(part, frame[sl], ax[sl], ay[sl])
-        rho_d[sl], rho_s[sl], residual[sl] = colour_albedo(terms, rgb[sl])
-        skipped = (dark | few)[sl]
-        rho_d[sl][skipped] = 0.0
-        rho_s[sl][skipped] = 0.0
-        _post_flags(flags[sl], part, terms, frame[sl], ax[sl], ay[sl], rho_s[sl].mean(dim=1), grey[sl],
-                    settings, skipped)
+    # colour: every channel's albedos at the grey fit's frame and roughness, on all LEDs
+    skipped = dark | few
+    colour = engine.colour_fit(geo, rgb, frame, ax, ay)
+    rho_d, rho_s, residual = colour.rho_d, colour.rho_s, colour.residual
+    rho_d[skipped] = 0.0
+    rho_s[skipped] = 0.0
+    _post_flags(flags, geo, colour, frame, ax, ay, rho_s.mean(dim=1), grey, settings, skipped)
     if rho_d.shape[1] == 1:  # grey input: the same albedo in R, G, B
         rho_d, rho_s = rho_d.expand(-1, 3), rho_s.expand(-1, 3)
     normal, tangent, ax, ay = canonical(frame, ax, ay)
@@ -315,21 +303,10 @@ def _retry_poor(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, state: L
     return state
 
 
-def colour_albedo(terms: Terms, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Per-channel NNLS ρd, ρs (n, 3) for fixed bases, and the relative RGB residual."""
-    a, b, c, p, q = gram(terms.md, terms.ms, rgb)
-    rho_d, rho_s = nnls2(a, b, c, p, q)
-    model = rho_d.unsqueeze(-1) * terms.md.unsqueeze(1) + rho_s.unsqueeze(-1) * terms.ms.unsqueeze(1)
-    err = torch.linalg.vector_norm((model - rgb).flatten(1), dim=-1)
-    norm = torch.linalg.vector_norm(rgb.flatten(1), dim=-1)
-    residual = torch.where(norm > 0, err / torch.clamp(norm, min=1e-30), err)
-    return rho_d, rho_s, residual
-
-
-def _post_flags(flags: torch.Tensor, geo: PointGeometry, terms: Terms, frame: torch.Tensor,
+def _post_flags(flags: torch.Tensor, geo: PointGeometry, colour: ColourFit, frame: torch.Tensor,
                 ax: torch.Tensor, ay: torch.Tensor, rho_s: torch.Tensor, grey: torch.Tensor,
                 settings: LmSettings, skipped: torch.Tensor) -> None:
-    spec_norm = rho_s * torch.linalg.vector_norm(terms.ms, dim=-1)
+    spec_norm = rho_s * colour.spec_norm
     nospec = spec_norm < NO_SPECULAR_SHARE * torch.linalg.vector_norm(grey, dim=-1)
     flags[nospec & ~skipped] |= int(FitFlags.NO_SPECULAR)
     ratio = torch.maximum(ax, ay) / torch.minimum(ax, ay)
@@ -339,12 +316,8 @@ def _post_flags(flags: torch.Tensor, geo: PointGeometry, terms: Terms, frame: to
     grazing = (n[:, 2] < GRAZING_COS) | (cos_o < GRAZING_COS)
     flags[grazing & ~skipped] |= int(FitFlags.GRAZING)
     # the lobe's peak falls between LEDs: only its tail is seen, which trades ρs against α
-    hl = torch.bmm(frame, geo.h)
-    wz = torch.bmm(frame[:, 2:3], geo.wi).squeeze(1)
-    s = hl[:, 0] ** 2 / (ax * ax).unsqueeze(-1) + hl[:, 1] ** 2 / (ay * ay).unsqueeze(-1) + hl[:, 2] ** 2
-    seen = (geo.led_factor > 0) & (wz > 0) & (hl[:, 2] > 0)
-    s_min = torch.where(seen, s, torch.full_like(s, float("inf"))).amin(dim=-1)
-    flags[(s_min > 2.0) & ~nospec & ~skipped] |= int(FitFlags.LOBE_UNDERSAMPLED)
+    assert colour.lobe_s_min is not None
+    flags[(colour.lobe_s_min > 2.0) & ~nospec & ~skipped] |= int(FitFlags.LOBE_UNDERSAMPLED)
     lo, hi = settings.alpha_min * 1.001, settings.alpha_max * 0.999
     at_bound = (torch.minimum(ax, ay) <= lo) | (torch.maximum(ax, ay) >= hi)
     flags[at_bound & ~nospec & ~skipped] |= int(FitFlags.ALPHA_AT_BOUND)

@@ -23,11 +23,10 @@ import numpy as np
 import torch
 
 from pipeline.fit.engines import select_engine
-from pipeline.fit.fitter import FitResult, canonical, check_positions, colour_albedo
+from pipeline.fit.fitter import FitResult, canonical, check_positions
 from pipeline.fit.flags import FitFlags
 from pipeline.fit.lm import LmSettings, initial_state, levenberg_marquardt
-from pipeline.fit.model import PointGeometry, evaluate, point_geometry
-from pipeline.fit.problem import project
+from pipeline.fit.model import PointGeometry, point_geometry
 from pipeline.fit.start import frame_from
 from pipeline.physics.lumitexel import RigTensors
 from pipeline.physics.rig import Rig
@@ -124,7 +123,8 @@ def _refine_group(rig: Rig, fit: FitResult, out: FitResult, idx: np.ndarray, b: 
         state = initial_state(geo, grey, frame, ax, ay, proj, engine=engine)
         state = levenberg_marquardt(geo, grey, state, settings, cancel, proj, engine=engine)
         ax, ay = torch.exp(state.log_ax), torch.exp(state.log_ay)
-        rho_d, rho_s, residual = colour_albedo(project(evaluate(geo, state.frame, ax, ay), proj), rgb)
+        colour = engine.colour_fit(geo, rgb, state.frame, ax, ay, proj)
+        rho_d, rho_s, residual = colour.rho_d, colour.rho_s, colour.residual
         normal, tangent, ax, ay = canonical(state.frame, ax, ay)
     out.normal[idx] = normal.cpu().numpy()
     out.tangent[idx] = tangent.cpu().numpy()

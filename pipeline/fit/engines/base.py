@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Protocol
 
 import torch
@@ -30,3 +31,22 @@ class FitEngine(Protocol):
         """Refine ``state`` (same order); a point whose cost is <= exact ||y||² is done.
         Raises CancelledError when ``cancel()`` turns true."""
         ...
+
+    def colour_fit(self, geo: PointGeometry, rgb: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
+                   alpha_y: torch.Tensor, projection: torch.Tensor | None = None) -> ColourFit:
+        """Every channel's albedos of targets ``rgb`` (N, C, c) (with ``projection``: (N, C, k))
+        at these parameters, the residual, and what the flags need."""
+        ...
+
+
+@dataclass
+class ColourFit:
+    """Per point at fixed frame and roughness: per-channel exact-NNLS albedos (N, C), the
+    relative residual over all channels (N,), ‖Ms‖ (N,) of the specular basis per unit ρs, and
+    (lumitexels only, else None) the lobe test's smallest s over the LEDs that see it (N,)."""
+
+    rho_d: torch.Tensor
+    rho_s: torch.Tensor
+    residual: torch.Tensor
+    spec_norm: torch.Tensor
+    lobe_s_min: torch.Tensor | None

@@ -17,10 +17,13 @@ from collections.abc import Callable
 import torch
 
 from pipeline.errors import CancelledError
+from pipeline.fit.engines.base import ColourFit
 from pipeline.fit.model import NUM_PARAMS, PointGeometry, evaluate, rotate_frames
-from pipeline.fit.problem import project, solve_albedo
+from pipeline.fit.problem import colour_albedo, lobe_s_min, project, solve_albedo
 from pipeline.fit.state import LmSettings, LmState
 
+# points x LEDs of the colour pass's torch temporaries at once (~200 MB in float32)
+COLOUR_CHUNK_ELEMENTS = 1 << 20
 # shrink the working set once this share of it is still active (copying costs ~4 model ops)
 COMPACT_BELOW = 0.85
 
@@ -62,6 +65,28 @@ class BatchedTorchEngine:
     name = "batched-torch"
     # points x LEDs evaluated at once by the torch model: ~200 MB of temporaries
     chunk_elements = 1 << 20
+
+    def colour_fit(self, geo: PointGeometry, rgb: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
+                   alpha_y: torch.Tensor, projection: torch.Tensor | None = None) -> ColourFit:
+        """The torch model's bases and per-channel NNLS, in slices of COLOUR_CHUNK_ELEMENTS points x LEDs."""
+        n, c = len(geo), geo.led_factor.shape[1]
+        step = max(16, COLOUR_CHUNK_ELEMENTS // max(1, c))
+        parts = []
+        for a in range(0, n, step):
+            sl = slice(a, min(n, a + step))
+            part = geo.part(sl)
+            terms = project(evaluate(part, frame[sl], alpha_x[sl], alpha_y[sl]), projection)
+            rd, rs, res = colour_albedo(terms, rgb[sl])
+            s_min = None if projection is not None else lobe_s_min(part, frame[sl], alpha_x[sl], alpha_y[sl])
+            parts.append((rd, rs, res, torch.linalg.vector_norm(terms.ms, dim=-1), s_min))
+        if not parts:
+            z = rgb.new_zeros((0, rgb.shape[1]))
+            return ColourFit(z, z.clone(), rgb.new_zeros(0), rgb.new_zeros(0),
+                             None if projection is not None else rgb.new_zeros(0))
+        cols = list(zip(*parts, strict=True))
+        s_min = None if projection is not None else torch.cat(cols[4])
+        rd, rs, res, spec = (torch.cat(c) for c in cols[:4])
+        return ColourFit(rd, rs, res, spec, s_min)
 
     def trial_costs(self, geo: PointGeometry, y: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
                     alpha_y: torch.Tensor, projection: torch.Tensor | None = None

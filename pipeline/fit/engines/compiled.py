@@ -16,6 +16,7 @@ import torch
 
 from pipeline.errors import CancelledError
 from pipeline.fit import kernels, lm_kernel
+from pipeline.fit.engines.base import ColourFit
 from pipeline.fit.kernels import parallel_points
 from pipeline.fit.model import PointGeometry
 from pipeline.fit.nnls import nnls2
@@ -40,6 +41,37 @@ class CompiledCpuEngine:
     # points x LEDs fitted together (the kernels keep only the ~36 bytes of geometry per
     # entry, ~150 MB): bigger batches than the torch model's, fewer LM iterations in all
     chunk_elements = 1 << 22
+
+    def colour_fit(self, geo: PointGeometry, rgb: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
+                   alpha_y: torch.Tensor, projection: torch.Tensor | None = None) -> ColourFit:
+        """colour_kernel.colour_points (float64 Gram entries), then the per-channel NNLS in torch."""
+        from pipeline.fit.colour_kernel import colour_points
+
+        n, nc, dt = len(geo), rgb.shape[1], rgb.dtype
+        arrays = geo.kernel_arrays()
+        yn = rgb.contiguous().numpy()
+        pt = projection_for_kernels(projection)
+        f = frame.to(torch.float64).contiguous().numpy()
+        alphas = torch.stack([alpha_x, alpha_y], dim=1).to(torch.float64).contiguous().numpy()
+        out = np.empty((n, 3 + 3 * nc))
+        s_min = np.empty(n if projection is None else 0)
+        rows = np.arange(n, dtype=np.int64)
+
+        def run(sl: slice) -> None:
+            colour_points(rows[sl], *arrays, yn, pt, f[sl], alphas[sl], out[sl],
+                          s_min[sl] if s_min.shape[0] else s_min)
+
+        kernels.parallel_points(run, n, torch.get_num_threads())
+        g = torch.from_numpy(out)
+        a, b, c = g[:, 0:1], g[:, 1:2], g[:, 2:3]
+        p, q, yy = g[:, 3::3], g[:, 4::3], g[:, 5::3]  # (n, C)
+        rd, rs = nnls2(a, b, c, p, q)
+        # the squared residual from the float64 Gram entries, per channel, summed over channels
+        err = torch.clamp(yy - 2.0 * (rd * p + rs * q) + rd * rd * a + 2.0 * rd * rs * b + rs * rs * c, min=0)
+        err, norm = torch.sqrt(err.sum(dim=1)), torch.sqrt(yy.sum(dim=1))
+        residual = torch.where(norm > 0, err / torch.clamp(norm, min=1e-30), err)
+        lobe = None if projection is not None else torch.from_numpy(s_min).to(dt)
+        return ColourFit(rd.to(dt), rs.to(dt), residual.to(dt), torch.sqrt(g[:, 2]).to(dt), lobe)
 
     def trial_costs(self, geo: PointGeometry, y: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
                     alpha_y: torch.Tensor, projection: torch.Tensor | None = None
