@@ -116,8 +116,14 @@ def _entry_weights(rgb: torch.Tensor, saturation: float | None, given: torch.Ten
     """Weights (n, c) in [0, 1] and the saturated / invalid point masks.
 
     ``given`` (n, c): the capture's own weights (0 where a measurement was saturated)."""
-    finite = torch.isfinite(rgb).all(dim=1)  # (n, c)
-    clean = torch.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0)
+    # one sum tells whether any entry is NaN or infinite (a finite sum: none is); the
+    # per-entry test and the cleaned copy only for the chunks that have some
+    if bool(torch.isfinite(rgb.sum(dtype=torch.float64))):
+        finite = torch.ones(rgb.shape[0], rgb.shape[2], dtype=torch.bool, device=rgb.device)
+        clean = rgb
+    else:
+        finite = torch.isfinite(rgb).all(dim=1)  # (n, c)
+        clean = torch.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0)
     peak = clean.amax(dim=1)  # (n, c): brightest channel
     if saturation is not None:
         clipped = peak >= saturation

@@ -113,46 +113,80 @@ def _led_model(i, j, wi, h, led_factor, spec_factor, f9, ax2, ay2, point):  # pr
 
 
 @njit(inline=True)
-def _led_jacobian(i, j, wi, h, led_factor, spec_factor, f9, ax2, ay2, rd, rs, point, dpo
-                  ):  # pragma: no cover
-    """Md, Ms and ∂(ρd Md + ρs Ms)/∂(ω_t, ω_b, ω_n, ln αx, ln αy) of point i under LED j
-    (model.evaluate's formulas; ∂/∂ρd, ∂/∂ρs are Md, Ms); dpo: _point_setup's ωo parts."""
-    t0, t1, t2, b0, b1, b2, n0, n1, n2 = f9
-    dpo_x, dpo_y, dpo_z, dpo_ax, dpo_ay = dpo
-    wz = n0 * wi[i, 0, j] + n1 * wi[i, 1, j] + n2 * wi[i, 2, j]
-    if wz <= 0:
-        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    wx = t0 * wi[i, 0, j] + t1 * wi[i, 1, j] + t2 * wi[i, 2, j]
-    wy = b0 * wi[i, 0, j] + b1 * wi[i, 1, j] + b2 * wi[i, 2, j]
-    hx = t0 * h[i, 0, j] + t1 * h[i, 1, j] + t2 * h[i, 2, j]
-    hy = b0 * h[i, 0, j] + b1 * h[i, 1, j] + b2 * h[i, 2, j]
-    hz = n0 * h[i, 0, j] + n1 * h[i, 1, j] + n2 * h[i, 2, j]
-    inv_ax2, inv_ay2 = 1.0 / ax2, 1.0 / ay2
-    lf = led_factor[i, j]
-    md = lf * wz * _INV_PI
-    inv_s = 1.0 / (hx * hx * inv_ax2 + hy * hy * inv_ay2 + hz * hz)
-    wzc = max(wz, 1e-6)
-    inv_wz2 = 1.0 / (wzc * wzc)
-    a2i = (ax2 * wx * wx + ay2 * wy * wy) * inv_wz2
-    sqi = math.sqrt(1.0 + a2i)
-    ms = spec_factor[i, j] * 2.0 / (1.0 + sqi) * (inv_s * inv_s) * point
-    u = 4.0 * inv_s
-    gi = -1.0 / (sqi * (1.0 + sqi))
-    gw = gi / wzc
-    giw = gi * inv_wz2
-    spec = ms * rs
-    diff = lf * rd * _INV_PI
-    j0 = spec * (u * hy * hz * (1.0 - inv_ay2) + gw * wy * (ay2 + a2i) + dpo_x) - diff * wy
-    j1 = spec * (u * hx * hz * (inv_ax2 - 1.0) - gw * wx * (ax2 + a2i) + dpo_y) + diff * wx
-    j2 = spec * (u * hx * hy * (inv_ay2 - inv_ax2) + gi * wx * wy * (ax2 - ay2) * inv_wz2 + dpo_z)
-    j3 = spec * (u * hx * hx * inv_ax2 + giw * ax2 * wx * wx + dpo_ax)
-    j4 = spec * (u * hy * hy * inv_ay2 + giw * ay2 * wy * wy + dpo_ay)
-    return md, ms, j0, j1, j2, j3, j4
+def _frame9(f):  # pragma: no cover
+    return f[0, 0], f[0, 1], f[0, 2], f[1, 0], f[1, 1], f[1, 2], f[2, 0], f[2, 1], f[2, 2]
+
+
+# LEDs per block of the two-pass kernels below: a first, branch-free pass puts the per-LED
+# terms of a block into small buffers (vectorised over LEDs), a second one reduces them; the
+# buffers (7 x 256 float64, 14 KB) stay in the L1 cache
+LED_BLOCK = 256
 
 
 @njit(inline=True)
-def _frame9(f):  # pragma: no cover
-    return f[0, 0], f[0, 1], f[0, 2], f[1, 0], f[1, 1], f[1, 2], f[2, 0], f[2, 1], f[2, 2]
+def _model_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, point, md, ms
+                 ):  # pragma: no cover
+    """md[j - j0], ms[j - j0] = _led_model(i, j) for LEDs j0 <= j < j1, without branches (an
+    LED below the point's horizon gets 0 by a mask), so that the loop vectorises."""
+    t0, t1, t2, b0, b1, b2, n0, n1, n2 = f9
+    inv_ax2, inv_ay2 = 1.0 / ax2, 1.0 / ay2
+    for j in range(j0, j1):
+        x0, x1, x2 = np.float64(wi[i, 0, j]), np.float64(wi[i, 1, j]), np.float64(wi[i, 2, j])
+        g0, g1, g2 = np.float64(h[i, 0, j]), np.float64(h[i, 1, j]), np.float64(h[i, 2, j])
+        wz = n0 * x0 + n1 * x1 + n2 * x2
+        lit = 1.0 if wz > 0 else 0.0
+        wx = t0 * x0 + t1 * x1 + t2 * x2
+        wy = b0 * x0 + b1 * x1 + b2 * x2
+        hx = t0 * g0 + t1 * g1 + t2 * g2
+        hy = b0 * g0 + b1 * g1 + b2 * g2
+        hz = n0 * g0 + n1 * g1 + n2 * g2
+        s = hx * hx * inv_ax2 + hy * hy * inv_ay2 + hz * hz
+        wzc = max(wz, 1e-6)
+        a2i = (ax2 * wx * wx + ay2 * wy * wy) / (wzc * wzc)
+        g1i = 2.0 / (1.0 + math.sqrt(1.0 + a2i))
+        md[j - j0] = lit * led_factor[i, j] * wz * _INV_PI
+        ms[j - j0] = lit * spec_factor[i, j] * g1i / (s * s) * point
+
+
+@njit(inline=True)
+def _jacobian_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, rd, rs, point, dpo, e
+                    ):  # pragma: no cover
+    """e[0..4, j - j0] = ∂(ρd Md + ρs Ms)/∂(ω_t, ω_b, ω_n, ln αx, ln αy), e[5] = Md, e[6] = Ms
+    for LEDs j0 <= j < j1: _led_jacobian's formulas without branches (masked), vectorised."""
+    t0, t1, t2, b0, b1, b2, n0, n1, n2 = f9
+    dpo_x, dpo_y, dpo_z, dpo_ax, dpo_ay = dpo
+    inv_ax2, inv_ay2 = 1.0 / ax2, 1.0 / ay2
+    for j in range(j0, j1):
+        x0, x1, x2 = np.float64(wi[i, 0, j]), np.float64(wi[i, 1, j]), np.float64(wi[i, 2, j])
+        g0, g1, g2 = np.float64(h[i, 0, j]), np.float64(h[i, 1, j]), np.float64(h[i, 2, j])
+        wz = n0 * x0 + n1 * x1 + n2 * x2
+        lit = 1.0 if wz > 0 else 0.0
+        wx = t0 * x0 + t1 * x1 + t2 * x2
+        wy = b0 * x0 + b1 * x1 + b2 * x2
+        hx = t0 * g0 + t1 * g1 + t2 * g2
+        hy = b0 * g0 + b1 * g1 + b2 * g2
+        hz = n0 * g0 + n1 * g1 + n2 * g2
+        lf = lit * led_factor[i, j]
+        inv_s = 1.0 / (hx * hx * inv_ax2 + hy * hy * inv_ay2 + hz * hz)
+        wzc = max(wz, 1e-6)
+        inv_wz2 = 1.0 / (wzc * wzc)
+        a2i = (ax2 * wx * wx + ay2 * wy * wy) * inv_wz2
+        sqi = math.sqrt(1.0 + a2i)
+        ms = lit * spec_factor[i, j] * 2.0 / (1.0 + sqi) * (inv_s * inv_s) * point
+        u = 4.0 * inv_s
+        gi = -1.0 / (sqi * (1.0 + sqi))
+        gw = gi / wzc
+        giw = gi * inv_wz2
+        spec = ms * rs
+        diff = lf * rd * _INV_PI
+        k = j - j0
+        e[0, k] = spec * (u * hy * hz * (1.0 - inv_ay2) + gw * wy * (ay2 + a2i) + dpo_x) - diff * wy
+        e[1, k] = spec * (u * hx * hz * (inv_ax2 - 1.0) - gw * wx * (ax2 + a2i) + dpo_y) + diff * wx
+        e[2, k] = spec * (u * hx * hy * (inv_ay2 - inv_ax2) + gi * wx * wy * (ax2 - ay2) * inv_wz2 + dpo_z)
+        e[3, k] = spec * (u * hx * hx * inv_ax2 + giw * ax2 * wx * wx + dpo_ax)
+        e[4, k] = spec * (u * hy * hy * inv_ay2 + giw * ay2 * wy * wy + dpo_ay)
+        e[5, k] = lf * wz * _INV_PI
+        e[6, k] = ms
 
 
 @njit
@@ -160,17 +194,24 @@ def point_gram(i, wi, h, wo, led_factor, spec_factor, y, f, ax, ay, out):  # pra
     """out = (Md·Md, Md·Ms, Ms·Ms, Md·y, Ms·y, y·y) of point i at frame f (3, 3) (float64)."""
     visible, point = _point_setup(i, wo, f, ax, ay)[:2]
     f9, ax2, ay2 = _frame9(f), ax * ax, ay * ay
+    c = wi.shape[2]
+    md, ms = np.empty(LED_BLOCK), np.empty(LED_BLOCK)
     saa = sab = sbb = say = sby = syy = 0.0
-    for j in range(wi.shape[2]):
-        yj = y[i, j]
-        syy += yj * yj
-        if visible:
-            md, ms = _led_model(i, j, wi, h, led_factor, spec_factor, f9, ax2, ay2, point)
-            saa += md * md
-            sab += md * ms
-            sbb += ms * ms
-            say += md * yj
-            sby += ms * yj
+    for j0 in range(0, c, LED_BLOCK):
+        j1 = min(c, j0 + LED_BLOCK)
+        for j in range(j0, j1):
+            yj = np.float64(y[i, j])
+            syy += yj * yj
+        if not visible:
+            continue
+        _model_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, point, md, ms)
+        for k in range(j1 - j0):
+            a, b, yj = md[k], ms[k], np.float64(y[i, j0 + k])
+            saa += a * a
+            sab += a * b
+            sbb += b * b
+            say += a * yj
+            sby += b * yj
     out[0], out[1], out[2], out[3], out[4], out[5] = saa, sab, sbb, say, sby, syy
 
 
@@ -181,16 +222,21 @@ def point_gram_projected(i, wi, h, wo, led_factor, spec_factor, y, pt, f, ax, ay
     pd, ps = np.zeros(k), np.zeros(k)
     visible, point = _point_setup(i, wo, f, ax, ay)[:2]
     f9, ax2, ay2 = _frame9(f), ax * ax, ay * ay
+    c = wi.shape[2]
+    md, ms = np.empty(LED_BLOCK), np.empty(LED_BLOCK)
     if visible:
-        for j in range(wi.shape[2]):
-            md, ms = _led_model(i, j, wi, h, led_factor, spec_factor, f9, ax2, ay2, point)
-            if md != 0.0 or ms != 0.0:
-                for q in range(k):
-                    pd[q] += pt[j, q] * md
-                    ps[q] += pt[j, q] * ms
+        for j0 in range(0, c, LED_BLOCK):
+            j1 = min(c, j0 + LED_BLOCK)
+            _model_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, point, md, ms)
+            for t in range(j1 - j0):
+                a, b = md[t], ms[t]
+                if a != 0.0 or b != 0.0:
+                    for q in range(k):
+                        pd[q] += pt[j0 + t, q] * a
+                        ps[q] += pt[j0 + t, q] * b
     saa = sab = sbb = say = sby = syy = 0.0
     for q in range(k):
-        yq = y[i, q]
+        yq = np.float64(y[i, q])
         saa += pd[q] * pd[q]
         sab += pd[q] * ps[q]
         sbb += ps[q] * ps[q]
@@ -223,95 +269,70 @@ def point_normal_equations(i, wi, h, wo, led_factor, spec_factor, y, f, ax, ay, 
     """jtj = JᵀJ (7, 7), g = Jᵀr (7) of point i over (ω_t, ω_b, ω_n, ln αx, ln αy, ρd, ρs)."""
     visible, point, dx, dy, dz, dax, day = _point_setup(i, wo, f, ax, ay)
     f9, ax2, ay2, dpo = _frame9(f), ax * ax, ay * ay, (dx, dy, dz, dax, day)
-    s00 = s01 = s02 = s03 = s04 = s05 = s06 = 0.0
-    s11 = s12 = s13 = s14 = s15 = s16 = 0.0
-    s22 = s23 = s24 = s25 = s26 = 0.0
-    s33 = s34 = s35 = s36 = 0.0
-    s44 = s45 = s46 = 0.0
-    s55 = s56 = 0.0
-    s66 = 0.0
-    r0 = r1 = r2 = r3 = r4 = r5 = r6 = 0.0
-    if visible:
-        for j in range(wi.shape[2]):
-            j5, j6, j0, j1, j2, j3, j4 = _led_jacobian(i, j, wi, h, led_factor, spec_factor, f9, ax2, ay2,
-                                                       rd, rs, point, dpo)
-            res = rd * j5 + rs * j6 - y[i, j]
-            s00 += j0 * j0
-            s01 += j0 * j1
-            s02 += j0 * j2
-            s03 += j0 * j3
-            s04 += j0 * j4
-            s05 += j0 * j5
-            s06 += j0 * j6
-            s11 += j1 * j1
-            s12 += j1 * j2
-            s13 += j1 * j3
-            s14 += j1 * j4
-            s15 += j1 * j5
-            s16 += j1 * j6
-            s22 += j2 * j2
-            s23 += j2 * j3
-            s24 += j2 * j4
-            s25 += j2 * j5
-            s26 += j2 * j6
-            s33 += j3 * j3
-            s34 += j3 * j4
-            s35 += j3 * j5
-            s36 += j3 * j6
-            s44 += j4 * j4
-            s45 += j4 * j5
-            s46 += j4 * j6
-            s55 += j5 * j5
-            s56 += j5 * j6
-            s66 += j6 * j6
-            r0 += j0 * res
-            r1 += j1 * res
-            r2 += j2 * res
-            r3 += j3 * res
-            r4 += j4 * res
-            r5 += j5 * res
-            r6 += j6 * res
-    upper = (s00, s01, s02, s03, s04, s05, s06, s11, s12, s13, s14, s15, s16, s22, s23, s24, s25, s26,
-             s33, s34, s35, s36, s44, s45, s46, s55, s56, s66)
-    q = 0
     for a in range(7):
-        for b in range(a, 7):
-            jtj[a, b] = upper[q]
-            jtj[b, a] = upper[q]
-            q += 1
-    g[0], g[1], g[2], g[3], g[4], g[5], g[6] = r0, r1, r2, r3, r4, r5, r6
+        g[a] = 0.0
+        for b in range(7):
+            jtj[a, b] = 0.0
+    if not visible:
+        return
+    c = wi.shape[2]
+    e = np.empty((7, LED_BLOCK))
+    r = np.empty(LED_BLOCK)
+    for j0 in range(0, c, LED_BLOCK):
+        j1 = min(c, j0 + LED_BLOCK)
+        m = j1 - j0
+        _jacobian_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, rd, rs, point, dpo, e)
+        for t in range(m):
+            r[t] = rd * e[5, t] + rs * e[6, t] - np.float64(y[i, j0 + t])
+        # 28 + 7 dot products over the block, each a vectorised reduction
+        for a in range(7):
+            acc = 0.0
+            for t in range(m):
+                acc += e[a, t] * r[t]
+            g[a] += acc
+            for b in range(a, 7):
+                acc = 0.0
+                for t in range(m):
+                    acc += e[a, t] * e[b, t]
+                jtj[a, b] += acc
+    for a in range(7):
+        for b in range(a + 1, 7):
+            jtj[b, a] = jtj[a, b]
 
 
 @njit
 def point_normal_equations_projected(i, wi, h, wo, led_factor, spec_factor, y, pt, f, ax, ay, rd, rs,
                                      jtj, g):  # pragma: no cover
-    """point_normal_equations of the measurements W m (pt = Wᵀ (c, k), y (N, k)): J = W ∂m."""
+    """point_normal_equations of the measurements W m (pt = Wᵀ (c, k), y (N, k)): J = W ∂m.
+    The model's W m is ρd (W Md) + ρs (W Ms), two of the seven projected rows."""
     k = pt.shape[1]
     pj = np.zeros((7, k))
-    pm = np.zeros(k)
     visible, point, dx, dy, dz, dax, day = _point_setup(i, wo, f, ax, ay)
     f9, ax2, ay2, dpo = _frame9(f), ax * ax, ay * ay, (dx, dy, dz, dax, day)
+    c = wi.shape[2]
+    e = np.empty((7, LED_BLOCK))
     if visible:
-        for j in range(wi.shape[2]):
-            e5, e6, e0, e1, e2, e3, e4 = _led_jacobian(i, j, wi, h, led_factor, spec_factor, f9, ax2, ay2,
-                                                       rd, rs, point, dpo)
-            if e5 == 0.0 and e6 == 0.0:
-                continue
-            m = rd * e5 + rs * e6
-            for q in range(k):
-                w = pt[j, q]
-                pm[q] += w * m
-                pj[0, q] += w * e0
-                pj[1, q] += w * e1
-                pj[2, q] += w * e2
-                pj[3, q] += w * e3
-                pj[4, q] += w * e4
-                pj[5, q] += w * e5
-                pj[6, q] += w * e6
+        for j0 in range(0, c, LED_BLOCK):
+            j1 = min(c, j0 + LED_BLOCK)
+            _jacobian_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, rd, rs, point, dpo, e)
+            for t in range(j1 - j0):
+                e5, e6 = e[5, t], e[6, t]
+                if e5 == 0.0 and e6 == 0.0:
+                    continue
+                e0, e1, e2, e3, e4 = e[0, t], e[1, t], e[2, t], e[3, t], e[4, t]
+                for q in range(k):
+                    w = pt[j0 + t, q]
+                    pj[0, q] += w * e0
+                    pj[1, q] += w * e1
+                    pj[2, q] += w * e2
+                    pj[3, q] += w * e3
+                    pj[4, q] += w * e4
+                    pj[5, q] += w * e5
+                    pj[6, q] += w * e6
     for a in range(7):
         acc = 0.0
         for q in range(k):
-            acc += pj[a, q] * (pm[q] - y[i, q])
+            acc += pj[a, q] * (rd * pj[5, q] + rs * pj[6, q] - np.float64(y[i, q]))
         g[a] = acc
         for b in range(a, 7):
             acc = 0.0
