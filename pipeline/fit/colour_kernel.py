@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from pipeline.fit.kernels import _frame9, _led_model, _point_setup, njit
+from pipeline.fit.kernels import LED_BLOCK, _frame9, _model_block, _point_setup, njit
 
 
 @njit
@@ -25,47 +25,52 @@ def colour_points(idx, wi, h, wo, led_factor, spec_factor, y, pt, frames, alphas
     (h_z > 0): above 2 no LED sees the lobe above a quarter of its peak."""
     nc = y.shape[1]
     kk = pt.shape[1]
+    c = wi.shape[2]
     projected = pt.shape[0] > 0
     pd, ps = np.zeros(kk), np.zeros(kk)
+    md, ms = np.empty(LED_BLOCK), np.empty(LED_BLOCK)
     for k in range(idx.shape[0]):
         i = idx[k]
         f = frames[k]
         ax, ay = alphas[k, 0], alphas[k, 1]
         visible, point = _point_setup(i, wo, f, ax, ay)[:2]
         f9, ax2, ay2 = _frame9(f), ax * ax, ay * ay
-        t0, t1, t2, b0, b1, b2, n0, n1, n2 = f9
         o = out[k]
         for q in range(o.shape[0]):
             o[q] = 0.0
         if projected:
             pd[:] = 0.0
             ps[:] = 0.0
-        smin = math.inf
-        for j in range(wi.shape[2]):
-            if s_min.shape[0] > 0:
-                wz = n0 * wi[i, 0, j] + n1 * wi[i, 1, j] + n2 * wi[i, 2, j]
-                hz = n0 * h[i, 0, j] + n1 * h[i, 1, j] + n2 * h[i, 2, j]
-                if led_factor[i, j] > 0 and wz > 0 and hz > 0:
-                    hx = t0 * h[i, 0, j] + t1 * h[i, 1, j] + t2 * h[i, 2, j]
-                    hy = b0 * h[i, 0, j] + b1 * h[i, 1, j] + b2 * h[i, 2, j]
-                    smin = min(smin, hx * hx / ax2 + hy * hy / ay2 + hz * hz)
+        for j0 in range(0, c, LED_BLOCK):
             if not visible:
-                continue
-            md, ms = _led_model(i, j, wi, h, led_factor, spec_factor, f9, ax2, ay2, point)
-            if md == 0.0 and ms == 0.0:
-                continue
+                break
+            j1 = min(c, j0 + LED_BLOCK)
+            m = j1 - j0
+            _model_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, point, md, ms)
             if projected:
-                for q in range(kk):
-                    pd[q] += pt[j, q] * md
-                    ps[q] += pt[j, q] * ms
-            else:
-                o[0] += md * md
-                o[1] += md * ms
-                o[2] += ms * ms
-                for ch in range(nc):
-                    v = np.float64(y[i, ch, j])
-                    o[3 + 3 * ch] += md * v
-                    o[4 + 3 * ch] += ms * v
+                for t in range(m):
+                    a, b = md[t], ms[t]
+                    if a != 0.0 or b != 0.0:
+                        for q in range(kk):
+                            pd[q] += pt[j0 + t, q] * a
+                            ps[q] += pt[j0 + t, q] * b
+                continue
+            saa = sab = sbb = 0.0
+            for t in range(m):
+                saa += md[t] * md[t]
+                sab += md[t] * ms[t]
+                sbb += ms[t] * ms[t]
+            o[0] += saa
+            o[1] += sab
+            o[2] += sbb
+            for ch in range(nc):
+                sp = sq = 0.0
+                for t in range(m):
+                    v = np.float64(y[i, ch, j0 + t])
+                    sp += md[t] * v
+                    sq += ms[t] * v
+                o[3 + 3 * ch] += sp
+                o[4 + 3 * ch] += sq
         if projected:
             for q in range(kk):
                 o[0] += pd[q] * pd[q]
@@ -83,4 +88,16 @@ def colour_points(idx, wi, h, wo, led_factor, spec_factor, y, pt, frames, alphas
                 acc += v * v
             o[5 + 3 * ch] = acc
         if s_min.shape[0] > 0:
+            t0, t1, t2, b0, b1, b2, n0, n1, n2 = f9
+            smin = math.inf
+            for j in range(c):
+                x0, x1, x2 = np.float64(wi[i, 0, j]), np.float64(wi[i, 1, j]), np.float64(wi[i, 2, j])
+                g0, g1, g2 = np.float64(h[i, 0, j]), np.float64(h[i, 1, j]), np.float64(h[i, 2, j])
+                wz = n0 * x0 + n1 * x1 + n2 * x2
+                hz = n0 * g0 + n1 * g1 + n2 * g2
+                hx = t0 * g0 + t1 * g1 + t2 * g2
+                hy = b0 * g0 + b1 * g1 + b2 * g2
+                v = hx * hx / ax2 + hy * hy / ay2 + hz * hz
+                seen = led_factor[i, j] > 0 and wz > 0 and hz > 0
+                smin = min(smin, v if seen else math.inf)
             s_min[k] = smin

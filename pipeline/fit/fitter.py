@@ -184,7 +184,12 @@ def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: tor
     if fit_idx.numel():
         sub_geo = geo.select(fit_idx) if fit_idx.numel() < n_pts else geo
         sub_y = grey[fit_idx]
-        state = _fit_grey(engine, sub_geo, sub_y, settings, cancel, coarse, fine_lm)
+        cgeo = None
+        if coarse is not None:  # the coarse LEDs' geometry computed, not gathered (a quarter of the work)
+            cw = None if everything else weight[fit_idx][:, coarse]
+            cgeo = point_geometry(rig_t.select(coarse), pos[fit_idx], cw)
+        state = _fit_grey(engine, sub_geo, sub_y, settings, cancel, coarse, fine_lm, cgeo)
+        del cgeo
         del sub_geo
         frame[fit_idx] = state.frame
         ax[fit_idx] = torch.exp(state.log_ax)
@@ -219,21 +224,23 @@ def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: tor
 
 def _fit_grey(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
               cancel: Callable[[], bool] | None, coarse: torch.Tensor | None = None,
-              fine_lm: bool = True) -> LmState:
+              fine_lm: bool = True, cgeo: PointGeometry | None = None) -> LmState:
     """LM from the best start; points left with a poor fit retry from their other starts.
 
     With ``coarse`` (LED indices), starts and LM run first on those LEDs only, and LM on
     all LEDs continues from the coarse result (unless ``fine_lm`` is False: then the coarse
     result, with albedos and cost on all LEDs, is the answer): most iterations then cost a
-    quarter. The retries go the same way.
+    quarter. The retries go the same way. ``cgeo``: ``geo`` on the coarse LEDs, when the
+    caller has it.
     """
     if coarse is None:
         starts = ranked_starts(geo, y, settings, engine=engine)
         state = levenberg_marquardt(geo, y, starts[0], settings, cancel, engine=engine)
         return _retry_poor(engine, geo, y, state, starts[1:], settings, cancel, None)
-    cstarts = ranked_starts(geo.leds(coarse), y[:, coarse], settings, engine=engine)
-    state = _coarse_to_fine(engine, geo, y, cstarts[0], settings, cancel, coarse, fine_lm)
-    return _retry_poor(engine, geo, y, state, cstarts[1:], settings, cancel, coarse, fine_lm)
+    cgeo = geo.leds(coarse) if cgeo is None else cgeo
+    cstarts = ranked_starts(cgeo, y[:, coarse], settings, engine=engine)
+    state = _coarse_to_fine(engine, geo, y, cstarts[0], settings, cancel, coarse, fine_lm, cgeo)
+    return _retry_poor(engine, geo, y, state, cstarts[1:], settings, cancel, coarse, fine_lm, cgeo)
 
 
 def _on_all_leds(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, coarse_state: LmState) -> LmState:
@@ -256,9 +263,10 @@ def first_start(rig: Rig, geo: PointGeometry, y: torch.Tensor, settings: LmSetti
 
 def _coarse_to_fine(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, start: LmState,
                     settings: LmSettings, cancel: Callable[[], bool] | None, coarse: torch.Tensor,
-                    fine_lm: bool = True) -> LmState:
+                    fine_lm: bool = True, cgeo: PointGeometry | None = None) -> LmState:
     """LM on the coarse LEDs from ``start`` (a coarse state), then (``fine_lm``) on all LEDs."""
-    cs = levenberg_marquardt(geo.leds(coarse), y[:, coarse], start, settings, cancel, engine=engine)
+    cgeo = geo.leds(coarse) if cgeo is None else cgeo
+    cs = levenberg_marquardt(cgeo, y[:, coarse], start, settings, cancel, engine=engine)
     state = _on_all_leds(engine, geo, y, cs)
     state.iterations = cs.iterations
     if not fine_lm:
@@ -269,7 +277,8 @@ def _coarse_to_fine(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, star
 
 def _retry_poor(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, state: LmState,
                 alternatives: list[LmState], settings: LmSettings, cancel: Callable[[], bool] | None,
-                coarse: torch.Tensor | None, fine_lm: bool = True) -> LmState:
+                coarse: torch.Tensor | None, fine_lm: bool = True, cgeo: PointGeometry | None = None
+                ) -> LmState:
     """Points whose fit is poor try every alternative start; each keeps its best result."""
     norm = torch.linalg.vector_norm(y, dim=-1)
     rel = torch.sqrt(state.cost) / torch.clamp(norm, min=1e-30)
@@ -288,7 +297,8 @@ def _retry_poor(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, state: L
     else:
         # coarse LM for every alternative, then all LEDs only for each point's best of them
         sub = geo.select(rep)
-        cs = levenberg_marquardt(sub.leds(coarse), y[rep][:, coarse], stacked, settings, cancel,
+        csub = sub.leds(coarse) if cgeo is None else cgeo.select(rep)
+        cs = levenberg_marquardt(csub, y[rep][:, coarse], stacked, settings, cancel,
                                  engine=engine)
         lifted = _on_all_leds(engine, sub, y[rep], cs)
         pick = torch.argmin(lifted.cost.view(k, m), dim=0) * m + torch.arange(m, device=y.device)

@@ -93,26 +93,6 @@ def _point_setup(i, wo, f, ax, ay):  # pragma: no cover
 
 
 @njit(inline=True)
-def _led_model(i, j, wi, h, led_factor, spec_factor, f9, ax2, ay2, point):  # pragma: no cover
-    """Md, Ms of point i under LED j (0 where the LED is below the point's horizon);
-    f9 = the frame's rows t, b, n as 9 scalars."""
-    t0, t1, t2, b0, b1, b2, n0, n1, n2 = f9
-    wz = n0 * wi[i, 0, j] + n1 * wi[i, 1, j] + n2 * wi[i, 2, j]
-    if wz <= 0:
-        return 0.0, 0.0
-    wx = t0 * wi[i, 0, j] + t1 * wi[i, 1, j] + t2 * wi[i, 2, j]
-    wy = b0 * wi[i, 0, j] + b1 * wi[i, 1, j] + b2 * wi[i, 2, j]
-    hx = t0 * h[i, 0, j] + t1 * h[i, 1, j] + t2 * h[i, 2, j]
-    hy = b0 * h[i, 0, j] + b1 * h[i, 1, j] + b2 * h[i, 2, j]
-    hz = n0 * h[i, 0, j] + n1 * h[i, 1, j] + n2 * h[i, 2, j]
-    s = hx * hx / ax2 + hy * hy / ay2 + hz * hz
-    wzc = max(wz, 1e-6)
-    a2i = (ax2 * wx * wx + ay2 * wy * wy) / (wzc * wzc)
-    g1i = 2.0 / (1.0 + math.sqrt(1.0 + a2i))
-    return led_factor[i, j] * wz * _INV_PI, spec_factor[i, j] * g1i / (s * s) * point
-
-
-@njit(inline=True)
 def _frame9(f):  # pragma: no cover
     return f[0, 0], f[0, 1], f[0, 2], f[1, 0], f[1, 1], f[1, 2], f[2, 0], f[2, 1], f[2, 2]
 
@@ -126,8 +106,9 @@ LED_BLOCK = 256
 @njit(inline=True)
 def _model_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, point, md, ms
                  ):  # pragma: no cover
-    """md[j - j0], ms[j - j0] = _led_model(i, j) for LEDs j0 <= j < j1, without branches (an
-    LED below the point's horizon gets 0 by a mask), so that the loop vectorises."""
+    """Md, Ms of point i under LEDs j0 <= j < j1 into md[j - j0], ms[j - j0] (model.evaluate's
+    formulas; f9 = the frame's rows t, b, n as 9 scalars), without branches: an LED below the
+    point's horizon gets 0 by a mask, so that the loop vectorises."""
     t0, t1, t2, b0, b1, b2, n0, n1, n2 = f9
     inv_ax2, inv_ay2 = 1.0 / ax2, 1.0 / ay2
     for j in range(j0, j1):
@@ -152,7 +133,8 @@ def _model_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, point,
 def _jacobian_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, rd, rs, point, dpo, e
                     ):  # pragma: no cover
     """e[0..4, j - j0] = ∂(ρd Md + ρs Ms)/∂(ω_t, ω_b, ω_n, ln αx, ln αy), e[5] = Md, e[6] = Ms
-    for LEDs j0 <= j < j1: _led_jacobian's formulas without branches (masked), vectorised."""
+    for LEDs j0 <= j < j1 (model.evaluate's formulas; ∂/∂ρd, ∂/∂ρs are Md, Ms; dpo: _point_setup's
+    ωo parts), without branches as _model_block."""
     t0, t1, t2, b0, b1, b2, n0, n1, n2 = f9
     dpo_x, dpo_y, dpo_z, dpo_ax, dpo_ay = dpo
     inv_ax2, inv_ay2 = 1.0 / ax2, 1.0 / ay2
