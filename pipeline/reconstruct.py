@@ -468,9 +468,19 @@ def fit_chunk(spec: FitSpec, meas: np.ndarray, positions: np.ndarray, device: st
 
 
 def _fit_chunk(plan: FitSpec, meas: np.ndarray, positions: np.ndarray, device: str,
-               cancel: Callable[[], bool] | None, weights: np.ndarray | None = None) -> dict[str, np.ndarray]:
+               cancel: Callable[[], bool] | None, weights: np.ndarray | None = None,
+               stage_seconds: dict[str, float] | None = None) -> dict[str, np.ndarray]:
     """Decode (or take the OLAT lumitexels), fit, refine against the measurements (saturated ones
-    left out by ``weights``), and the fit's per-point uncertainty."""
+    left out by ``weights``), and the fit's per-point uncertainty. ``stage_seconds``: filled with
+    the wall seconds of each stage (decode, geometry, fit, refine, confidence; the benchmark's)."""
+    clock = [time.perf_counter()]
+
+    def stage(name: str) -> None:
+        now = time.perf_counter()
+        if stage_seconds is not None:
+            stage_seconds[name] = stage_seconds.get(name, 0.0) + now - clock[0]
+        clock[0] = now
+
     from pipeline.fit import fit_lumitexels
     from pipeline.fit.flags import FitFlags
     from pipeline.fit.lm import LmSettings
@@ -480,6 +490,7 @@ def _fit_chunk(plan: FitSpec, meas: np.ndarray, positions: np.ndarray, device: s
 
     calibrated = _calibrated(plan, meas, device)
     lum = _lumitexels(plan, calibrated)
+    stage("decode")
     lost = None
     if weights is not None:
         lost = np.mean(weights < 1, axis=1) > LOST_FRACTION
@@ -492,6 +503,7 @@ def _fit_chunk(plan: FitSpec, meas: np.ndarray, positions: np.ndarray, device: s
     # all take it (each computed its own, 11 % of a kang2018 chunk)
     geo = point_geometry(RigTensors.from_rig(plan.fit_rig, device, torch.float32),
                          torch.as_tensor(np.asarray(positions, np.float32), device=device))
+    stage("geometry")
     refined = plan.model is not None and plan.refine
     # with the refinement to follow, the decoded lumitexel's fit stops at the coarse LEDs
     # (docs/fitting.md, "Coarse to fine"): the refinement on all LEDs continues from there
@@ -499,6 +511,7 @@ def _fit_chunk(plan: FitSpec, meas: np.ndarray, positions: np.ndarray, device: s
                          geometry=geo, fine_lm=not refined)
     if lost is not None:
         fit.flags[lost] |= np.uint32(FitFlags.MEASUREMENTS_LOST)
+    stage("fit")
     if plan.model is not None and (plan.refine or plan.decode != "rgb"):
         # the refinement; for a luminance decode without it, only its colour NNLS against the
         # photographs (no LM iteration), which gives the grey fit its RGB albedos
@@ -507,9 +520,11 @@ def _fit_chunk(plan: FitSpec, meas: np.ndarray, positions: np.ndarray, device: s
                                        positions, device=device, noise=plan.noise if plan.refine else 0.0,
                                        settings=settings, cancel=cancel, weights=weights, geometry=geo)
     arrays = _albedos_in_range({k: np.asarray(getattr(fit, k)) for k in _FIT_FIELDS})
+    stage("refine")
     t = time.perf_counter()
     arrays.update(_confidence(plan, fit, calibrated, positions, device, geo))
     del geo
+    stage("confidence")
     # the uncertainty's cost, shared over the chunk's pixels: sums right wherever chunks ran
     arrays["confidence_s"] = np.full(len(positions), (time.perf_counter() - t) / max(1, len(positions)))
     return arrays

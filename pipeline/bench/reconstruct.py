@@ -7,6 +7,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -104,3 +105,42 @@ def measure_end_to_end(model_name: str, sample: str, resolution: int, binning: i
             rows.append({"decode": decode, "pixels": pixels, "seconds": dt, "pixels_per_s": pixels / dt,
                          "cpu_seconds": dcpu, "pixels_per_cpu_s": pixels / max(dcpu, 1e-9)})
     return rows
+
+
+def measure_stages(model_name: str, sample: str, resolution: int, binning: int, chunk: int, repeats: int,
+                   device: str, decode: str = "rgb") -> dict[str, Any]:
+    """Wall seconds of each stage of one reconstruction chunk (the session's first ``chunk``
+    pixels), best of ``repeats`` after a warm-up run: decode, the chunk's geometry, the fit of
+    the decoded lumitexels, the refinement against the photographs, the confidence."""
+    import numpy as np
+
+    from pipeline.acquisition.session import Session
+    from pipeline.fit.warmup import warm_up
+    from pipeline.reconstruct import _fit_chunk, _gather_measurements, _Plan
+
+    warm_up()
+    rig = rig_of_model(load_model(model_name))
+    with tempfile.TemporaryDirectory(prefix="lumistage-bench-") as tmp:
+        folder = Path(tmp) / "session"
+        for _ in capture_virtual(folder, rig, load_sample(sample, resolution), olat=False, model=model_name,
+                                 binning=binning, seed=0, cancel=None, stage="capture"):
+            pass
+        plan = _Plan(Session.open(folder), None, device, decode=decode, chunk_pixels=chunk)
+        meas = None
+        for _, arr in _gather_measurements(plan, Path(tmp), None):
+            meas = arr if arr is not None else meas
+        assert meas is not None
+        n = min(chunk, int(plan.pixels.size))
+        spec = plan.spec().to(device)
+        weights = None if plan.weights is None else plan.weights[:n]
+        best: dict[str, float] | None = None
+        for _ in range(max(1, repeats) + 1):  # the first is the warm-up
+            stages: dict[str, float] = {}
+            chunk_meas = np.ascontiguousarray(meas[:n])
+            _fit_chunk(spec, chunk_meas, plan.positions[:n], device, None, weights, stages)
+            if best is None or sum(stages.values()) < sum(best.values()):
+                best = stages
+    assert best is not None
+    return {"model": model_name, "sample": sample, "pixels": n, "decode": decode, "device": device,
+            "threads": torch.get_num_threads(), "stage_seconds": best, "seconds": sum(best.values()),
+            "pixels_per_s": n / sum(best.values())}

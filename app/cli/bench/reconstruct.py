@@ -22,7 +22,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", default=None, metavar="N,N",
                    help="instead: the end-to-end run in this process against LocalClusters of these worker "
                    "counts (same total threads), e.g. 1,2 (docs/distributed.md)")
-    p.add_argument("--chunk", type=int, default=256, help="chunk pixels of the --workers runs (default 256)")
+    p.add_argument("--chunk", type=int, default=256,
+                   help="chunk pixels of the --workers and --stages runs (default 256)")
+    p.add_argument("--stages", action="store_true",
+                   help="instead: the seconds of each stage (decode, geometry, fit, refinement, confidence) "
+                   "of one chunk of the end-to-end session, best of --repeats")
     p.add_argument("--library-samples", type=int, default=100,
                    help="--workers: predict a library of this many full photographs (default 100)")
     p.add_argument("--predict-workers", default="1,8,64", help="--workers: worker counts predicted for")
@@ -88,10 +92,35 @@ def run_workers(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_stages(args: argparse.Namespace) -> int:
+    import torch
+
+    from app.cli.common import print_json
+    from pipeline.bench.distributed import FULL_PHOTO_PIXELS
+    from pipeline.bench.reconstruct import measure_stages
+
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    res = measure_stages(args.model, args.sample, args.resolution, args.binning, args.chunk, args.repeats,
+                         device, args.decode.split(",")[-1].strip())
+    if args.json:
+        print_json(res)
+        return 0
+    total = res["seconds"]
+    print(f"one chunk of {res['pixels']} pixels ({res['model']}, {res['sample']}, {res['decode']} decode, "
+          f"{res['device']}, {res['threads']} threads), best of {args.repeats}:")
+    for name, sec in res["stage_seconds"].items():
+        print(f"  {name:<11} {sec:>7.3f} s  {100 * sec / total:>5.1f} %")
+    hours = FULL_PHOTO_PIXELS / res["pixels_per_s"] / 3600
+    print(f"  {'total':<11} {total:>7.3f} s = {res['pixels_per_s']:.1f} pixels/s; a full photograph's "
+          f"{FULL_PHOTO_PIXELS:,} pixels at this rate: {hours:.2f} h")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
     from app.cli.common import print_json
+    from pipeline.bench.distributed import FULL_PHOTO_PIXELS
     from pipeline.bench.reconstruct import measure_decode, measure_end_to_end
     from pipeline.errors import LumistageError
     from pipeline.reconstruct import DECODE_MODES
@@ -100,6 +129,8 @@ def run(args: argparse.Namespace) -> int:
         return run_workers(args)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.stages:
+        return run_stages(args)
     device = "cuda" if torch.cuda.is_available() else "cpu"
     decodes = tuple(v.strip() for v in args.decode.split(",") if v.strip())
     if not decodes or any(d not in DECODE_MODES for d in decodes):
@@ -123,5 +154,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"reconstruct end to end, {row['decode']} decode ({args.sample}, {args.resolution}x"
               f"{args.resolution} texels, binning {args.binning}): {row['pixels']} pixels in "
               f"{row['seconds']:.1f} s = {row['pixels_per_s']:.1f} pixels/s (CPU time "
-              f"{row['cpu_seconds']:.1f} s = {row['pixels_per_cpu_s']:.1f} pixels per CPU-second)")
+              f"{row['cpu_seconds']:.1f} s = {row['pixels_per_cpu_s']:.1f} pixels per CPU-second); "
+              f"a full photograph's {FULL_PHOTO_PIXELS:,} pixels at this rate: "
+              f"{FULL_PHOTO_PIXELS / row['pixels_per_s'] / 3600:.2f} h")
     return 0
