@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from pipeline.fit.kernels import LED_BLOCK, _frame9, _model_block, _point_setup, njit
+from pipeline.fit.kernels import LED_BLOCK, _frame9, _model_block, _point_setup, _project2, njit
 
 
 @njit
@@ -48,12 +48,7 @@ def colour_points(idx, wi, h, wo, led_factor, spec_factor, y, pt, frames, alphas
             m = j1 - j0
             _model_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, point, md, ms)
             if projected:
-                for t in range(m):
-                    a, b = md[t], ms[t]
-                    if a != 0.0 or b != 0.0:
-                        for q in range(kk):
-                            pd[q] += pt[j0 + t, q] * a
-                            ps[q] += pt[j0 + t, q] * b
+                _project2(md, ms, m, j0, pt, pd, ps)
                 continue
             saa = sab = sbb = 0.0
             for t in range(m):

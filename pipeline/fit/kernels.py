@@ -171,6 +171,61 @@ def _jacobian_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, rd,
         e[6, k] = ms
 
 
+@njit(inline=True)
+def _project2(md, ms, m, j0, pt, pd, ps):  # pragma: no cover
+    """pd += Wᵀ-weighted Md, ps += Ms over a block: pd[q] += Σ_t pt[j0 + t, q] md[t] (t < m),
+    four LEDs per update of the accumulators (2x fewer loads and stores than one at a time)."""
+    k = pt.shape[1]
+    t = 0
+    while t + 4 <= m:
+        j = j0 + t
+        a0, a1, a2, a3 = md[t], md[t + 1], md[t + 2], md[t + 3]
+        b0, b1, b2, b3 = ms[t], ms[t + 1], ms[t + 2], ms[t + 3]
+        for q in range(k):
+            w0, w1, w2, w3 = pt[j, q], pt[j + 1, q], pt[j + 2, q], pt[j + 3, q]
+            pd[q] += w0 * a0 + w1 * a1 + w2 * a2 + w3 * a3
+            ps[q] += w0 * b0 + w1 * b1 + w2 * b2 + w3 * b3
+        t += 4
+    while t < m:
+        for q in range(k):
+            pd[q] += pt[j0 + t, q] * md[t]
+            ps[q] += pt[j0 + t, q] * ms[t]
+        t += 1
+
+
+@njit(inline=True)
+def _project7(e, m, j0, pt, pj):  # pragma: no cover
+    """pj[a, q] += Σ_t pt[j0 + t, q] e[a, t] for the seven rows of a block (t < m), four LEDs
+    per update of the accumulators."""
+    k = pt.shape[1]
+    t = 0
+    while t + 4 <= m:
+        j = j0 + t
+        a0, a1, a2, a3 = e[0, t], e[0, t + 1], e[0, t + 2], e[0, t + 3]
+        b0, b1, b2, b3 = e[1, t], e[1, t + 1], e[1, t + 2], e[1, t + 3]
+        c0, c1, c2, c3 = e[2, t], e[2, t + 1], e[2, t + 2], e[2, t + 3]
+        d0, d1, d2, d3 = e[3, t], e[3, t + 1], e[3, t + 2], e[3, t + 3]
+        f0, f1, f2, f3 = e[4, t], e[4, t + 1], e[4, t + 2], e[4, t + 3]
+        g0, g1, g2, g3 = e[5, t], e[5, t + 1], e[5, t + 2], e[5, t + 3]
+        h0, h1, h2, h3 = e[6, t], e[6, t + 1], e[6, t + 2], e[6, t + 3]
+        for q in range(k):
+            w0, w1, w2, w3 = pt[j, q], pt[j + 1, q], pt[j + 2, q], pt[j + 3, q]
+            pj[0, q] += w0 * a0 + w1 * a1 + w2 * a2 + w3 * a3
+            pj[1, q] += w0 * b0 + w1 * b1 + w2 * b2 + w3 * b3
+            pj[2, q] += w0 * c0 + w1 * c1 + w2 * c2 + w3 * c3
+            pj[3, q] += w0 * d0 + w1 * d1 + w2 * d2 + w3 * d3
+            pj[4, q] += w0 * f0 + w1 * f1 + w2 * f2 + w3 * f3
+            pj[5, q] += w0 * g0 + w1 * g1 + w2 * g2 + w3 * g3
+            pj[6, q] += w0 * h0 + w1 * h1 + w2 * h2 + w3 * h3
+        t += 4
+    while t < m:
+        for q in range(k):
+            w = pt[j0 + t, q]
+            for a in range(7):
+                pj[a, q] += w * e[a, t]
+        t += 1
+
+
 @njit
 def point_gram(i, wi, h, wo, led_factor, spec_factor, y, f, ax, ay, out):  # pragma: no cover
     """out = (Md·Md, Md·Ms, Ms·Ms, Md·y, Ms·y, y·y) of point i at frame f (3, 3) (float64)."""
@@ -210,12 +265,7 @@ def point_gram_projected(i, wi, h, wo, led_factor, spec_factor, y, pt, f, ax, ay
         for j0 in range(0, c, LED_BLOCK):
             j1 = min(c, j0 + LED_BLOCK)
             _model_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, point, md, ms)
-            for t in range(j1 - j0):
-                a, b = md[t], ms[t]
-                if a != 0.0 or b != 0.0:
-                    for q in range(k):
-                        pd[q] += pt[j0 + t, q] * a
-                        ps[q] += pt[j0 + t, q] * b
+            _project2(md, ms, j1 - j0, j0, pt, pd, ps)
     saa = sab = sbb = say = sby = syy = 0.0
     for q in range(k):
         yq = np.float64(y[i, q])
@@ -297,20 +347,7 @@ def point_normal_equations_projected(i, wi, h, wo, led_factor, spec_factor, y, p
         for j0 in range(0, c, LED_BLOCK):
             j1 = min(c, j0 + LED_BLOCK)
             _jacobian_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, rd, rs, point, dpo, e)
-            for t in range(j1 - j0):
-                e5, e6 = e[5, t], e[6, t]
-                if e5 == 0.0 and e6 == 0.0:
-                    continue
-                e0, e1, e2, e3, e4 = e[0, t], e[1, t], e[2, t], e[3, t], e[4, t]
-                for q in range(k):
-                    w = pt[j0 + t, q]
-                    pj[0, q] += w * e0
-                    pj[1, q] += w * e1
-                    pj[2, q] += w * e2
-                    pj[3, q] += w * e3
-                    pj[4, q] += w * e4
-                    pj[5, q] += w * e5
-                    pj[6, q] += w * e6
+            _project7(e, j1 - j0, j0, pt, pj)
     for a in range(7):
         acc = 0.0
         for q in range(k):
