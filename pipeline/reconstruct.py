@@ -504,11 +504,10 @@ def _fit_chunk(plan: FitSpec, meas: np.ndarray, positions: np.ndarray, device: s
     geo = point_geometry(RigTensors.from_rig(plan.fit_rig, device, torch.float32),
                          torch.as_tensor(np.asarray(positions, np.float32), device=device))
     stage("geometry")
-    refined = plan.model is not None and plan.refine
-    # with the refinement to follow, the decoded lumitexel's fit stops at the coarse LEDs
-    # (docs/fitting.md, "Coarse to fine"): the refinement on all LEDs continues from there
+    # (fine_lm=False, the refinement continuing from the coarse LEDs' fit, was 1.3x faster but
+    # cost 0.45 dB on the kang2018 brushed-metal demo: docs/fitting.md, "Coarse to fine")
     fit = fit_lumitexels(plan.fit_rig, lum, positions, device=device, cancel=cancel, weights=olat_weights,
-                         geometry=geo, fine_lm=not refined)
+                         geometry=geo)
     if lost is not None:
         fit.flags[lost] |= np.uint32(FitFlags.MEASUREMENTS_LOST)
     stage("fit")
