@@ -13,7 +13,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rig", default="kang2018", help="rig (default kang2018)")
     p.add_argument("--patterns", type=int, default=32, help="number of patterns (default 32)")
     p.add_argument("--size", type=int, default=512, help="image width and height (default 512)")
-    p.add_argument("--chunks", type=int, default=2, help="chunks to reconstruct (default 2)")
+    p.add_argument("--chunks", type=int, default=2, help="chunks to reconstruct (default 2; 0: all of them)")
+    p.add_argument("--model", default=None,
+                   help="a trained model (e.g. kang2018-32) instead of an untrained one: its patterns, every "
+                   "pixel a random material at its own plane point, for timing a whole reconstruction")
     p.add_argument("--chunk", type=int, default=2048, help="pixels per chunk (default 2048)")
     p.add_argument("--widths", default=None,
                    help="decoder widths: a preset (paper, wide, compact, tiny) or 10 widths (default: the "
@@ -39,12 +42,13 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="lumistage-mem-") as tmp:
         folder = Path(args.out) if args.out else Path(tmp)
         r = measure(folder, args.rig, args.patterns, args.size, args.chunks, args.chunk,
-                    torch_device(args.torch_device), log=lambda s: print(s, flush=True), widths=args.widths)
+                    torch_device(args.torch_device), log=lambda s: print(s, flush=True), widths=args.widths,
+                    model_name=args.model)
     if args.json:
         print_json(r)
     else:
         print(f"{r['rig']}, {r['size']}x{r['size']} px, {r['num_patterns']} patterns: peak RSS "
               f"{r['peak_rss_mib']:.0f} MiB ({r['rss_mib_at_start']:.0f} MiB after imports), "
               f"{r['pixels_fitted']} of {r['pixels_to_fit']} pixels fitted, "
-              f"{r['pixels_per_s']:.1f} px/s")
+              f"{r['pixels_per_s']:.1f} px/s in {r['seconds_reconstructing']:.0f} s")
     return 0
