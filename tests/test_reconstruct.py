@@ -325,6 +325,15 @@ def test_bench_decode_figures_are_consistent():
         1 - r["decode_lumitexels_per_s"] / r["bare_decoder_lumitexels_per_s"], abs=1e-9)
 
 
+def test_bench_stages_split_one_chunk():
+    from pipeline.bench.reconstruct import measure_stages
+
+    r = measure_stages("mini-16", "brushed-metal", 12, 4, 48, 1, "cpu")
+    assert set(r["stage_seconds"]) == {"decode", "geometry", "fit", "refine", "confidence"}
+    assert all(v >= 0 for v in r["stage_seconds"].values()) and 0 < r["pixels"] <= 48
+    assert r["seconds"] == pytest.approx(sum(r["stage_seconds"].values()))
+
+
 def test_a_session_moved_with_its_model_still_reconstructs(patterns_session, tmp_path):
     import shutil
 
