@@ -468,16 +468,29 @@ def fit_chunk(spec: FitSpec, meas: np.ndarray, positions: np.ndarray, device: st
 
 
 def _fit_chunk(plan: FitSpec, meas: np.ndarray, positions: np.ndarray, device: str,
-               cancel: Callable[[], bool] | None, weights: np.ndarray | None = None) -> dict[str, np.ndarray]:
+               cancel: Callable[[], bool] | None, weights: np.ndarray | None = None,
+               stage_seconds: dict[str, float] | None = None) -> dict[str, np.ndarray]:
     """Decode (or take the OLAT lumitexels), fit, refine against the measurements (saturated ones
-    left out by ``weights``), and the fit's per-point uncertainty."""
+    left out by ``weights``), and the fit's per-point uncertainty. ``stage_seconds``: filled with
+    the wall seconds of each stage (decode, geometry, fit, refine, confidence; the benchmark's)."""
+    clock = [time.perf_counter()]
+
+    def stage(name: str) -> None:
+        now = time.perf_counter()
+        if stage_seconds is not None:
+            stage_seconds[name] = stage_seconds.get(name, 0.0) + now - clock[0]
+        clock[0] = now
+
     from pipeline.fit import fit_lumitexels
     from pipeline.fit.flags import FitFlags
     from pipeline.fit.lm import LmSettings
+    from pipeline.fit.model import point_geometry
     from pipeline.fit.refine import refine_with_measurements
+    from pipeline.physics.lumitexel import RigTensors
 
     calibrated = _calibrated(plan, meas, device)
     lum = _lumitexels(plan, calibrated)
+    stage("decode")
     lost = None
     if weights is not None:
         lost = np.mean(weights < 1, axis=1) > LOST_FRACTION
@@ -486,19 +499,31 @@ def _fit_chunk(plan: FitSpec, meas: np.ndarray, positions: np.ndarray, device: s
         starved = np.count_nonzero(weights > 0, axis=1) < min(MIN_USABLE_MEASUREMENTS, weights.shape[1])
         weights = np.where(starved[:, None], np.float32(1), weights)
     olat_weights = weights if plan.model is None else None  # an OLAT lumitexel is its measurements
-    fit = fit_lumitexels(plan.fit_rig, lum, positions, device=device, cancel=cancel, weights=olat_weights)
+    # the chunk's geometry against every LED, once: the fit, the refinement and the confidence
+    # all take it (each computed its own, 11 % of a kang2018 chunk)
+    geo = point_geometry(RigTensors.from_rig(plan.fit_rig, device, torch.float32),
+                         torch.as_tensor(np.asarray(positions, np.float32), device=device))
+    stage("geometry")
+    # (fine_lm=False, the refinement continuing from the coarse LEDs' fit, was 1.3x faster but
+    # cost 0.45 dB on the kang2018 brushed-metal demo: docs/fitting.md, "Coarse to fine")
+    fit = fit_lumitexels(plan.fit_rig, lum, positions, device=device, cancel=cancel, weights=olat_weights,
+                         geometry=geo)
     if lost is not None:
         fit.flags[lost] |= np.uint32(FitFlags.MEASUREMENTS_LOST)
+    stage("fit")
     if plan.model is not None and (plan.refine or plan.decode != "rgb"):
         # the refinement; for a luminance decode without it, only its colour NNLS against the
         # photographs (no LM iteration), which gives the grey fit its RGB albedos
         settings = None if plan.refine else LmSettings(max_iterations=0)
         fit = refine_with_measurements(plan.fit_rig, fit, calibrated, plan.model.patterns_quantized(),
                                        positions, device=device, noise=plan.noise if plan.refine else 0.0,
-                                       settings=settings, cancel=cancel, weights=weights)
+                                       settings=settings, cancel=cancel, weights=weights, geometry=geo)
     arrays = _albedos_in_range({k: np.asarray(getattr(fit, k)) for k in _FIT_FIELDS})
+    stage("refine")
     t = time.perf_counter()
-    arrays.update(_confidence(plan, fit, calibrated, positions, device))
+    arrays.update(_confidence(plan, fit, calibrated, positions, device, geo))
+    del geo
+    stage("confidence")
     # the uncertainty's cost, shared over the chunk's pixels: sums right wherever chunks ran
     arrays["confidence_s"] = np.full(len(positions), (time.perf_counter() - t) / max(1, len(positions)))
     return arrays
@@ -519,18 +544,18 @@ def _albedos_in_range(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return arrays
 
 
-def _confidence(plan: FitSpec, fit: Any, calibrated: torch.Tensor, positions: np.ndarray, device: str
-                ) -> dict[str, np.ndarray]:
+def _confidence(plan: FitSpec, fit: Any, calibrated: torch.Tensor, positions: np.ndarray, device: str,
+                geometry: Any = None) -> dict[str, np.ndarray]:
     """Uncertainty of each point's fit given the photographs (pipeline.fit.confidence): in the
     space of the measurements themselves, the patterns' values (OLAT: the lumitexel)."""
     from pipeline.fit.confidence import parameter_uncertainty
 
     if plan.model is None:
         values = parameter_uncertainty(plan.fit_rig, fit, calibrated * plan.scale, positions, None,
-                                       plan.noise, device)
+                                       plan.noise, device, geometry)
     else:
         values = parameter_uncertainty(plan.fit_rig, fit, calibrated, positions,
-                                       plan.model.patterns_quantized(), plan.noise, device)
+                                       plan.model.patterns_quantized(), plan.noise, device, geometry)
     return values
 
 

@@ -19,17 +19,16 @@ import torch
 
 from pipeline.errors import CancelledError, LumistageError
 from pipeline.fit.engines import FitEngine, select_engine
+from pipeline.fit.engines.base import ColourFit
 from pipeline.fit.flags import FitFlags
 from pipeline.fit.lm import LmSettings, LmState, initial_state, levenberg_marquardt
-from pipeline.fit.model import PointGeometry, Terms, evaluate, point_geometry
-from pipeline.fit.nnls import gram, nnls2
+from pipeline.fit.model import PointGeometry, point_geometry
+from pipeline.fit.problem import colour_albedo  # noqa: F401  (re-exported: the fitter's colour NNLS)
 from pipeline.fit.start import frame_from, ranked_starts
 from pipeline.physics.lumitexel import RigTensors
 from pipeline.physics.rig import Rig
 
 DEFAULT_ALPHA = 0.1  # roughness reported for points that are not fitted (DARK, FEW_SAMPLES)
-# points x LEDs evaluated at once by the torch model in the colour pass: ~200 MB of temporaries
-CHUNK_ELEMENTS = 1 << 20
 DARK_RATIO = 1e-3  # darker than a flat ρd = 0.001 diffuse point at the same place: DARK
 NO_SPECULAR_SHARE = 1e-3
 GRAZING_COS = 0.1
@@ -117,8 +116,14 @@ def _entry_weights(rgb: torch.Tensor, saturation: float | None, given: torch.Ten
     """Weights (n, c) in [0, 1] and the saturated / invalid point masks.
 
     ``given`` (n, c): the capture's own weights (0 where a measurement was saturated)."""
-    finite = torch.isfinite(rgb).all(dim=1)  # (n, c)
-    clean = torch.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0)
+    # one sum tells whether any entry is NaN or infinite (a finite sum: none is); the
+    # per-entry test and the cleaned copy only for the chunks that have some
+    if bool(torch.isfinite(rgb.sum(dtype=torch.float64))):
+        finite = torch.ones(rgb.shape[0], rgb.shape[2], dtype=torch.bool, device=rgb.device)
+        clean = rgb
+    else:
+        finite = torch.isfinite(rgb).all(dim=1)  # (n, c)
+        clean = torch.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0)
     peak = clean.amax(dim=1)  # (n, c): brightest channel
     if saturation is not None:
         clipped = peak >= saturation
@@ -146,20 +151,18 @@ def canonical(frame: torch.Tensor, ax: torch.Tensor, ay: torch.Tensor
     return n, t, torch.maximum(ax, ay), torch.minimum(ax, ay)
 
 
-def _slices(n: int, num_leds: int) -> list[slice]:
-    """Point ranges small enough for the torch model's temporaries (CHUNK_ELEMENTS)."""
-    step = max(16, CHUNK_ELEMENTS // num_leds)
-    return [slice(a, min(n, a + step)) for a in range(0, n, step)]
-
-
 def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: torch.Tensor,
                settings: LmSettings, saturation: float | None, cancel: Callable[[], bool] | None,
-               coarse: torch.Tensor | None = None, given: torch.Tensor | None = None) -> FitResult:
+               coarse: torch.Tensor | None = None, given: torch.Tensor | None = None,
+               geometry: PointGeometry | None = None, fine_lm: bool = True) -> FitResult:
     n_pts, dt, dev = rgb.shape[0], rgb.dtype, rgb.device
     weight, saturated, invalid = _entry_weights(rgb, saturation, given)
-    rgb = torch.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0) * weight.unsqueeze(1)
+    everything = bool((weight == 1).all())
+    if not everything:  # entries left out: zero them (the common all-ones case skips the copy)
+        rgb = torch.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0) * weight.unsqueeze(1)
     grey = rgb.mean(dim=1)
-    geo = point_geometry(rig_t, pos, weight)
+    # the caller's unweighted geometry is this chunk's as it stands when every entry counts
+    geo = geometry if geometry is not None and everything else point_geometry(rig_t, pos, weight)
     flags = torch.zeros(n_pts, dtype=torch.int64, device=dev)
     flags[saturated] |= int(FitFlags.SATURATED)
     flags[invalid] |= int(FitFlags.INVALID_INPUT)
@@ -181,7 +184,12 @@ def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: tor
     if fit_idx.numel():
         sub_geo = geo.select(fit_idx) if fit_idx.numel() < n_pts else geo
         sub_y = grey[fit_idx]
-        state = _fit_grey(engine, sub_geo, sub_y, settings, cancel, coarse)
+        cgeo = None
+        if coarse is not None:  # the coarse LEDs' geometry computed, not gathered (a quarter of the work)
+            cw = None if everything else weight[fit_idx][:, coarse]
+            cgeo = point_geometry(rig_t.select(coarse), pos[fit_idx], cw)
+        state = _fit_grey(engine, sub_geo, sub_y, settings, cancel, coarse, fine_lm, cgeo)
+        del cgeo
         del sub_geo
         frame[fit_idx] = state.frame
         ax[fit_idx] = torch.exp(state.log_ax)
@@ -191,18 +199,13 @@ def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: tor
         not_conv[fit_idx] = ~state.converged
         flags[not_conv] |= int(FitFlags.NOT_CONVERGED)
 
-    # the torch model's colour pass in slices: a fused-kernel chunk holds up to 4x more points
-    rho_d = torch.empty(n_pts, rgb.shape[1], dtype=dt, device=dev)
-    rho_s, residual = torch.empty_like(rho_d), torch.empty(n_pts, dtype=dt, device=dev)
-    for sl in _slices(n_pts, rgb.shape[-1]):
-        part = geo.part(sl)
-        terms = evaluate(part, frame[sl], ax[sl], ay[sl])
-        rho_d[sl], rho_s[sl], residual[sl] = colour_albedo(terms, rgb[sl])
-        skipped = (dark | few)[sl]
-        rho_d[sl][skipped] = 0.0
-        rho_s[sl][skipped] = 0.0
-        _post_flags(flags[sl], part, terms, frame[sl], ax[sl], ay[sl], rho_s[sl].mean(dim=1), grey[sl],
-                    settings, skipped)
+    # colour: every channel's albedos at the grey fit's frame and roughness, on all LEDs
+    skipped = dark | few
+    colour = engine.colour_fit(geo, rgb, frame, ax, ay)
+    rho_d, rho_s, residual = colour.rho_d, colour.rho_s, colour.residual
+    rho_d[skipped] = 0.0
+    rho_s[skipped] = 0.0
+    _post_flags(flags, geo, colour, frame, ax, ay, rho_s.mean(dim=1), grey, settings, skipped)
     if rho_d.shape[1] == 1:  # grey input: the same albedo in R, G, B
         rho_d, rho_s = rho_d.expand(-1, 3), rho_s.expand(-1, 3)
     normal, tangent, ax, ay = canonical(frame, ax, ay)
@@ -220,20 +223,24 @@ def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: tor
 
 
 def _fit_grey(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
-              cancel: Callable[[], bool] | None, coarse: torch.Tensor | None = None) -> LmState:
+              cancel: Callable[[], bool] | None, coarse: torch.Tensor | None = None,
+              fine_lm: bool = True, cgeo: PointGeometry | None = None) -> LmState:
     """LM from the best start; points left with a poor fit retry from their other starts.
 
     With ``coarse`` (LED indices), starts and LM run first on those LEDs only, and LM on
-    all LEDs continues from the coarse result: most iterations then cost a quarter. The
-    retries go the same way.
+    all LEDs continues from the coarse result (unless ``fine_lm`` is False: then the coarse
+    result, with albedos and cost on all LEDs, is the answer): most iterations then cost a
+    quarter. The retries go the same way. ``cgeo``: ``geo`` on the coarse LEDs, when the
+    caller has it.
     """
     if coarse is None:
         starts = ranked_starts(geo, y, settings, engine=engine)
         state = levenberg_marquardt(geo, y, starts[0], settings, cancel, engine=engine)
         return _retry_poor(engine, geo, y, state, starts[1:], settings, cancel, None)
-    cstarts = ranked_starts(geo.leds(coarse), y[:, coarse], settings, engine=engine)
-    state = _coarse_to_fine(engine, geo, y, cstarts[0], settings, cancel, coarse)
-    return _retry_poor(engine, geo, y, state, cstarts[1:], settings, cancel, coarse)
+    cgeo = geo.leds(coarse) if cgeo is None else cgeo
+    cstarts = ranked_starts(cgeo, y[:, coarse], settings, engine=engine)
+    state = _coarse_to_fine(engine, geo, y, cstarts[0], settings, cancel, coarse, fine_lm, cgeo)
+    return _retry_poor(engine, geo, y, state, cstarts[1:], settings, cancel, coarse, fine_lm, cgeo)
 
 
 def _on_all_leds(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, coarse_state: LmState) -> LmState:
@@ -255,17 +262,23 @@ def first_start(rig: Rig, geo: PointGeometry, y: torch.Tensor, settings: LmSetti
 
 
 def _coarse_to_fine(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, start: LmState,
-                    settings: LmSettings, cancel: Callable[[], bool] | None, coarse: torch.Tensor) -> LmState:
-    """LM on the coarse LEDs from ``start`` (a coarse state), then on all LEDs."""
-    cs = levenberg_marquardt(geo.leds(coarse), y[:, coarse], start, settings, cancel, engine=engine)
+                    settings: LmSettings, cancel: Callable[[], bool] | None, coarse: torch.Tensor,
+                    fine_lm: bool = True, cgeo: PointGeometry | None = None) -> LmState:
+    """LM on the coarse LEDs from ``start`` (a coarse state), then (``fine_lm``) on all LEDs."""
+    cgeo = geo.leds(coarse) if cgeo is None else cgeo
+    cs = levenberg_marquardt(cgeo, y[:, coarse], start, settings, cancel, engine=engine)
     state = _on_all_leds(engine, geo, y, cs)
     state.iterations = cs.iterations
+    if not fine_lm:
+        state.converged = cs.converged
+        return state
     return levenberg_marquardt(geo, y, state, settings, cancel, engine=engine)
 
 
 def _retry_poor(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, state: LmState,
                 alternatives: list[LmState], settings: LmSettings, cancel: Callable[[], bool] | None,
-                coarse: torch.Tensor | None) -> LmState:
+                coarse: torch.Tensor | None, fine_lm: bool = True, cgeo: PointGeometry | None = None
+                ) -> LmState:
     """Points whose fit is poor try every alternative start; each keeps its best result."""
     norm = torch.linalg.vector_norm(y, dim=-1)
     rel = torch.sqrt(state.cost) / torch.clamp(norm, min=1e-30)
@@ -284,13 +297,16 @@ def _retry_poor(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, state: L
     else:
         # coarse LM for every alternative, then all LEDs only for each point's best of them
         sub = geo.select(rep)
-        cs = levenberg_marquardt(sub.leds(coarse), y[rep][:, coarse], stacked, settings, cancel,
+        csub = sub.leds(coarse) if cgeo is None else cgeo.select(rep)
+        cs = levenberg_marquardt(csub, y[rep][:, coarse], stacked, settings, cancel,
                                  engine=engine)
         lifted = _on_all_leds(engine, sub, y[rep], cs)
         pick = torch.argmin(lifted.cost.view(k, m), dim=0) * m + torch.arange(m, device=y.device)
         best_alt = lifted.take(pick)
         best_alt.iterations = cs.iterations[pick]
-        cand = levenberg_marquardt(geo.select(retry), y[retry], best_alt, settings, cancel, engine=engine)
+        best_alt.converged = cs.converged[pick]
+        cand = (levenberg_marquardt(geo.select(retry), y[retry], best_alt, settings, cancel, engine=engine)
+                if fine_lm else best_alt)
         k = 1
     best = state.take(retry)
     for j in range(k):
@@ -303,21 +319,10 @@ def _retry_poor(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, state: L
     return state
 
 
-def colour_albedo(terms: Terms, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Per-channel NNLS ρd, ρs (n, 3) for fixed bases, and the relative RGB residual."""
-    a, b, c, p, q = gram(terms.md, terms.ms, rgb)
-    rho_d, rho_s = nnls2(a, b, c, p, q)
-    model = rho_d.unsqueeze(-1) * terms.md.unsqueeze(1) + rho_s.unsqueeze(-1) * terms.ms.unsqueeze(1)
-    err = torch.linalg.vector_norm((model - rgb).flatten(1), dim=-1)
-    norm = torch.linalg.vector_norm(rgb.flatten(1), dim=-1)
-    residual = torch.where(norm > 0, err / torch.clamp(norm, min=1e-30), err)
-    return rho_d, rho_s, residual
-
-
-def _post_flags(flags: torch.Tensor, geo: PointGeometry, terms: Terms, frame: torch.Tensor,
+def _post_flags(flags: torch.Tensor, geo: PointGeometry, colour: ColourFit, frame: torch.Tensor,
                 ax: torch.Tensor, ay: torch.Tensor, rho_s: torch.Tensor, grey: torch.Tensor,
                 settings: LmSettings, skipped: torch.Tensor) -> None:
-    spec_norm = rho_s * torch.linalg.vector_norm(terms.ms, dim=-1)
+    spec_norm = rho_s * colour.spec_norm
     nospec = spec_norm < NO_SPECULAR_SHARE * torch.linalg.vector_norm(grey, dim=-1)
     flags[nospec & ~skipped] |= int(FitFlags.NO_SPECULAR)
     ratio = torch.maximum(ax, ay) / torch.minimum(ax, ay)
@@ -327,12 +332,8 @@ def _post_flags(flags: torch.Tensor, geo: PointGeometry, terms: Terms, frame: to
     grazing = (n[:, 2] < GRAZING_COS) | (cos_o < GRAZING_COS)
     flags[grazing & ~skipped] |= int(FitFlags.GRAZING)
     # the lobe's peak falls between LEDs: only its tail is seen, which trades ρs against α
-    hl = torch.bmm(frame, geo.h)
-    wz = torch.bmm(frame[:, 2:3], geo.wi).squeeze(1)
-    s = hl[:, 0] ** 2 / (ax * ax).unsqueeze(-1) + hl[:, 1] ** 2 / (ay * ay).unsqueeze(-1) + hl[:, 2] ** 2
-    seen = (geo.led_factor > 0) & (wz > 0) & (hl[:, 2] > 0)
-    s_min = torch.where(seen, s, torch.full_like(s, float("inf"))).amin(dim=-1)
-    flags[(s_min > 2.0) & ~nospec & ~skipped] |= int(FitFlags.LOBE_UNDERSAMPLED)
+    assert colour.lobe_s_min is not None
+    flags[(colour.lobe_s_min > 2.0) & ~nospec & ~skipped] |= int(FitFlags.LOBE_UNDERSAMPLED)
     lo, hi = settings.alpha_min * 1.001, settings.alpha_max * 0.999
     at_bound = (torch.minimum(ax, ay) <= lo) | (torch.maximum(ax, ay) >= hi)
     flags[at_bound & ~nospec & ~skipped] |= int(FitFlags.ALPHA_AT_BOUND)
@@ -349,6 +350,8 @@ def fit_lumitexels(
     saturation: float | None = None,
     dtype: torch.dtype = torch.float32,
     weights: np.ndarray | torch.Tensor | None = None,
+    geometry: PointGeometry | None = None,
+    fine_lm: bool = True,
 ) -> FitResult:
     """Fit every lumitexel (N, c) grey or (N, 3, c) RGB seen at ``positions`` (N, 3) mm.
 
@@ -358,6 +361,14 @@ def fit_lumitexels(
     lobe-tail ambiguities of noise-free data further, see docs/fitting.md).
     ``weights`` (N, c) in [0, 1]: the capture's weight of each entry (0: saturated, left out
     and the point flagged SATURATED; a fraction: down-weighted).
+    ``geometry``: ``point_geometry`` of ``positions`` on ``device`` in ``dtype`` (unweighted),
+    when the caller has it already (a reconstruction shares it with the refinement and the
+    confidence); it is used wherever every entry of a point counts.
+    ``fine_lm``: on coarse-to-fine rigs, continue LM on all LEDs after the coarse LEDs (the
+    paper's fit of the whole lumitexel). False stops at the coarse LEDs' solution (albedos,
+    colour, residual and flags are still of all LEDs): for a caller that refines every point
+    on all LEDs afterwards (reconstruction, pipeline.fit.refine), where the fine stage's fit to
+    the decoder's errors is undone anyway (docs/fitting.md).
     Raises CancelledError when ``cancel()`` turns true.
     """
     lum = _as_tensor(lumitexels, "lumitexels")
@@ -373,6 +384,9 @@ def fit_lumitexels(
     given = None if weights is None else _as_tensor(weights, "weights")
     if given is not None and tuple(given.shape) != (n, rig.num_leds):
         raise LumistageError(f"weights: shape {tuple(given.shape)} must be ({n}, {rig.num_leds})")
+    if geometry is not None and (len(geometry) != n or geometry.led_factor.shape[1] != rig.num_leds):
+        raise LumistageError(f"geometry: {len(geometry)} points x {geometry.led_factor.shape[1]} LEDs, "
+                             f"but the fit has {n} x {rig.num_leds}")
     parts = []
     for start in range(0, n, step):
         if cancel is not None and cancel():
@@ -382,8 +396,9 @@ def fit_lumitexels(
         rgb = rgb.unsqueeze(1) if rgb.ndim == 2 else rgb
         w = None if given is None else given[sl].to(device=device, dtype=dtype)
         with torch.no_grad():
+            geo = None if geometry is None else geometry.part(sl)
             parts.append(_fit_chunk(engine, rig_t, rgb, pos[sl].to(device=device, dtype=dtype),
-                                    settings, saturation, cancel, coarse, w))
+                                    settings, saturation, cancel, coarse, w, geo, fine_lm))
         if progress is not None:
             progress(sl.stop, n)
     if not parts:
