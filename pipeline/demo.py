@@ -107,6 +107,19 @@ class SensorSetup:
 
 
 FLAT_FIELD_IMAGES = 16  # photographs of the diffuse patch averaged into the flat field (0.3 % noise)
+# The flat field's uniform patterns give the sample centre at most this diffuse irradiance
+# (lumitexel units per unit albedo): mini's every LED at 255, which the virtual camera takes
+# unsaturated at its shortest exposure. kang2018's 10,240 LEDs at 255 give 3,317 and saturate
+# every pixel even at 0.25 ms (the flat field then had no pixel to fit), so they light at 16.
+FLAT_FIELD_IRRADIANCE = 210.4
+
+
+def flat_field_level(rig: Any) -> int:
+    """The PWM level (1..255) of every LED in the flat field's photographs of ``rig``."""
+    from pipeline.calibration.radiometric import diffuse_basis
+
+    full = float(diffuse_basis(rig, np.zeros((1, 3))).sum())
+    return int(np.clip(np.floor(255 * FLAT_FIELD_IRRADIANCE / max(full, 1e-12)), 1, 255))
 
 
 @dataclass(frozen=True)
@@ -342,7 +355,7 @@ def run_demo_steps(out: str | Path, sample: str = DEFAULT_SAMPLE, *, rig: str = 
         from pipeline.acquisition.session import Session
         from pipeline.calibration.flat_field import fit_flat_field
 
-        uniform = np.full((FLAT_FIELD_IMAGES, capture_rig.num_leds), 255, np.uint8)
+        uniform = np.full((FLAT_FIELD_IMAGES, capture_rig.num_leds), flat_field_level(capture_rig), np.uint8)
         yield from timed("flat_field", capture_virtual(out / "flat-session", capture_rig,
                                                        load_sample("diffuse-patch", resolution), olat=False,
                                                        model=model, binning=binning, seed=seed + 2,

@@ -129,3 +129,20 @@ def test_snapshot_model_copies_and_verifies(tmp_path):
     (dest / "weights.safetensors").write_bytes(b"broken")
     with pytest.raises(LumistageError):
         snapshot_model("mini-16", dest)
+
+
+def test_the_flat_field_lights_a_large_rig_dimmer():
+    """Every LED of kang2018 at 255 saturated every pixel of the flat-field photographs even at
+    the camera's shortest exposure (the demo then stopped): its LEDs light so that the sample
+    centre gets the irradiance mini's all-on patterns give it."""
+    import numpy as np
+
+    from pipeline.calibration.radiometric import diffuse_basis
+    from pipeline.demo import FLAT_FIELD_IRRADIANCE, flat_field_level
+    from pipeline.physics.rig import load_rig
+
+    assert flat_field_level(load_rig("mini")) == 255
+    kang = load_rig("kang2018")
+    level = flat_field_level(kang)
+    irradiance = level / 255 * float(diffuse_basis(kang, np.zeros((1, 3))).sum())
+    assert 1 <= level < 64 and 0.9 * FLAT_FIELD_IRRADIANCE < irradiance <= FLAT_FIELD_IRRADIANCE
