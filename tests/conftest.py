@@ -54,3 +54,31 @@ def full_rig():
     from pipeline.physics.rig import load_rig
 
     return load_rig("kang2018")
+
+
+@pytest.fixture
+def studio_window(qtbot, tmp_path):
+    """Open a studio window on the virtual rig (sessions under tmp_path), connected; closed, with
+    no worker left, at the end of the test. Call it with a QSize to resize it before showing."""
+    windows = []
+
+    def open_window(size=None):
+        from app.studio.main_window import MainWindow
+        from app.studio.session_state import Step, StepState
+        from app.studio.settings import Settings
+
+        settings = Settings()
+        settings.set("sessions_root", str(tmp_path / "sessions"))
+        w = MainWindow(settings=settings, connect_virtual=True, install_hooks=False)
+        qtbot.addWidget(w)
+        if size is not None:
+            w.resize(size)
+        w.show()
+        qtbot.waitUntil(lambda: w.state.step_state(Step.RIG) == StepState.DONE, timeout=20_000)
+        windows.append(w)
+        return w
+
+    yield open_window
+    for w in windows:
+        w.close()
+        assert not w.pool.active

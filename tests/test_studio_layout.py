@@ -70,17 +70,9 @@ def test_the_check_finds_a_cut_off_label_and_a_clipped_progress_message(qtbot):
     assert text_problems(host) == []  # given room, the bar grows to the lines it needs
 
 
-def test_every_step_fits_a_1024_by_700_window_with_a_model_and_a_long_session_path(qtbot, tmp_path):
-    from app.studio.main_window import MainWindow
-    from app.studio.settings import Settings
-
-    settings = Settings()
-    settings.set("sessions_root", str(tmp_path / "sessions"))
-    w = MainWindow(settings=settings, connect_virtual=True, install_hooks=False)
-    qtbot.addWidget(w)
-    w.resize(LAPTOP)
-    w.show()
-    qtbot.waitUntil(lambda: w.state.step_state(Step.RIG) == StepState.DONE, timeout=20_000)
+def test_every_step_fits_a_1024_by_700_window_with_a_model_and_a_long_session_path(qtbot, tmp_path,
+                                                                                    studio_window):
+    w = studio_window(LAPTOP)
     w.panels[Step.PATTERNS].load("mini-16")
     qtbot.waitUntil(lambda: w.state.model is not None and not w.pool.active, timeout=30_000)
     assert w.width() == 1024  # loading a model does not widen the window

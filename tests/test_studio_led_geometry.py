@@ -23,20 +23,8 @@ def fresh_settings(tmp_path, monkeypatch):
 
 
 @pytest.fixture
-def window(qtbot, tmp_path):
-    from app.studio.main_window import MainWindow
-    from app.studio.settings import Settings
-
-    settings = Settings()
-    settings.set("sessions_root", str(tmp_path / "sessions"))
-    w = MainWindow(settings=settings, connect_virtual=True, install_hooks=False)
-    qtbot.addWidget(w)
-    w.resize(LAPTOP)
-    w.show()
-    qtbot.waitUntil(lambda: w.state.step_state(Step.RIG) == StepState.DONE, timeout=20_000)
-    yield w
-    w.close()
-    assert not w.pool.active
+def window(studio_window):
+    return studio_window(LAPTOP)
 
 
 def plain(label) -> str:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from app.studio.session_state import Step, StepState
+from app.studio.session_state import Step
 
 genicam = pytest.importorskip("genicam")
 
@@ -42,19 +42,8 @@ def ports(monkeypatch):
 
 
 @pytest.fixture
-def window(qtbot, tmp_path, ports):
-    from app.studio.main_window import MainWindow
-    from app.studio.settings import Settings
-
-    settings = Settings()
-    settings.set("sessions_root", str(tmp_path / "sessions"))
-    w = MainWindow(settings=settings, connect_virtual=True, install_hooks=False)
-    qtbot.addWidget(w)
-    w.show()
-    qtbot.waitUntil(lambda: w.state.step_state(Step.RIG) == StepState.DONE, timeout=20_000)
-    yield w
-    w.close()
-    assert not w.pool.active
+def window(studio_window, ports):
+    return studio_window()
 
 
 def test_rig_step_lists_serial_ports_off_the_gui_thread_and_refreshes(window, qtbot, ports):

@@ -20,11 +20,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from pipeline.acquisition.samples import load_sample
-from pipeline.demo import capture_virtual
+from pipeline.bench.reconstruct import capture_session
 from pipeline.distributed import ClusterOptions, DaskRunner, open_cluster
 from pipeline.fit.warmup import warm_up
-from pipeline.ldae.modelio import load_model, rig_of_model
 from pipeline.reconstruct import ChunkTask, FitSpec, LocalRunner, reconstruct_session
 
 # sample-region pixels of one 2,736 x 2,192 kang2018 photograph (docs/demo.md)
@@ -60,14 +58,6 @@ class TimedLocalRunner(LocalRunner):
         for task in tasks:
             self.bytes_in += int(task[1].nbytes + task[2].nbytes + (0 if task[3] is None else task[3].nbytes))
             yield task
-
-
-def _capture(folder: Path, model_name: str, sample: str, resolution: int, binning: int) -> Path:
-    rig = rig_of_model(load_model(model_name))
-    for _ in capture_virtual(folder, rig, load_sample(sample, resolution), olat=False, model=model_name,
-                             binning=binning, seed=0, cancel=None, stage="capture"):
-        pass
-    return folder
 
 
 def peak_rss_bytes() -> int:
@@ -145,7 +135,7 @@ def measure_distributed(model_name: str, sample: str, resolution: int, binning: 
     torch.set_num_threads(threads)
     warm_up()
     with tempfile.TemporaryDirectory(prefix="lumistage-bench-dist-") as tmp, contextlib.ExitStack() as stack:
-        folder = _capture(Path(tmp) / "session", model_name, sample, resolution, binning)
+        folder = capture_session(Path(tmp) / "session", model_name, sample, resolution, binning)
         clusters, starts = [], []
         for n in workers:
             t = time.perf_counter()

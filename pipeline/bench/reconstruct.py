@@ -87,15 +87,20 @@ def measure_int8(decoder: torch.nn.Module, code: torch.Tensor, repeats: int) -> 
             "int8_mean_error_of_range": float((out - ref).abs().mean()) / span}
 
 
+def capture_session(folder: Path, model_name: str, sample: str, resolution: int, binning: int) -> Path:
+    """A virtual patterns session of ``sample`` under the model's patterns (the benches' input)."""
+    rig = rig_of_model(load_model(model_name))
+    for _ in capture_virtual(folder, rig, load_sample(sample, resolution), olat=False, model=model_name,
+                             binning=binning, seed=0, cancel=None, stage="capture"):
+        pass
+    return folder
+
+
 def measure_end_to_end(model_name: str, sample: str, resolution: int, binning: int, device: str,
                        decodes: tuple[str, ...] = ("rgb",)) -> list[dict[str, float | int | str]]:
     """Capture a small virtual session, then time reconstruct_session on it, once per decode mode."""
-    rig = rig_of_model(load_model(model_name))
     with tempfile.TemporaryDirectory(prefix="lumistage-bench-") as tmp:
-        folder = Path(tmp) / "session"
-        for _ in capture_virtual(folder, rig, load_sample(sample, resolution), olat=False, model=model_name,
-                                 binning=binning, seed=0, cancel=None, stage="capture"):
-            pass
+        folder = capture_session(Path(tmp) / "session", model_name, sample, resolution, binning)
         rows: list[dict[str, float | int | str]] = []
         for decode in decodes:
             t, cpu = time.perf_counter(), time.process_time()
@@ -119,12 +124,8 @@ def measure_stages(model_name: str, sample: str, resolution: int, binning: int, 
     from pipeline.reconstruct import _fit_chunk, _gather_measurements, _Plan
 
     warm_up()
-    rig = rig_of_model(load_model(model_name))
     with tempfile.TemporaryDirectory(prefix="lumistage-bench-") as tmp:
-        folder = Path(tmp) / "session"
-        for _ in capture_virtual(folder, rig, load_sample(sample, resolution), olat=False, model=model_name,
-                                 binning=binning, seed=0, cancel=None, stage="capture"):
-            pass
+        folder = capture_session(Path(tmp) / "session", model_name, sample, resolution, binning)
         plan = _Plan(Session.open(folder), None, device, decode=decode, chunk_pixels=chunk)
         meas = None
         for _, arr in _gather_measurements(plan, Path(tmp), None):
