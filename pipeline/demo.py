@@ -224,11 +224,17 @@ def _common_mask(*maps: SvbrdfMaps) -> np.ndarray:
     return m
 
 
+# a texel whose specular albedo (grey) is at least this has a lobe the photographs show; below
+# it (brushed-metal's dark surround: ρs 0.05 at α 0.3) the roughness barely changes a pixel
+VISIBLE_LOBE_RHO_S = 0.2
+
+
 def parameter_errors(gt: SvbrdfMaps, fit: SvbrdfMaps, mask: np.ndarray) -> dict[str, float]:
     """Per-texel errors of fitted maps against the ground truth, over ``mask``.
 
     Roughness is compared as the sorted pair (larger, smaller α), since a fit reports
-    αx >= αy with the tangent along αx while ground truth may use either order.
+    αx >= αy with the tangent along αx while ground truth may use either order; also over
+    the texels with a visible lobe alone (ground-truth grey ρs >= VISIBLE_LOBE_RHO_S).
     """
     n_gt = gt.normal / np.linalg.norm(gt.normal, axis=-1, keepdims=True)
     n_fit = fit.normal / np.linalg.norm(fit.normal, axis=-1, keepdims=True)
@@ -236,11 +242,15 @@ def parameter_errors(gt: SvbrdfMaps, fit: SvbrdfMaps, mask: np.ndarray) -> dict[
     a_gt = np.sort(np.stack([gt.alpha_x, gt.alpha_y], -1), -1)[mask]
     a_fit = np.sort(np.stack([fit.alpha_x, fit.alpha_y], -1), -1)[mask]
     log_err = np.abs(np.log(np.maximum(a_fit, 1e-6)) - np.log(np.maximum(a_gt, 1e-6)))
+    rel_err = np.abs(a_fit / np.maximum(a_gt, 1e-6) - 1)
+    lobe = gt.rho_s.mean(axis=-1)[mask] >= VISIBLE_LOBE_RHO_S
     return {
         "normal_angle_deg_mean": float(ang.mean()),
         "normal_angle_deg_median": float(np.median(ang)),
         "roughness_log_error_mean": float(log_err.mean()),
-        "roughness_rel_error_median": float(np.median(np.abs(a_fit / np.maximum(a_gt, 1e-6) - 1))),
+        "roughness_rel_error_median": float(np.median(rel_err)),
+        "roughness_rel_error_median_visible_lobe": float(np.median(rel_err[lobe])) if lobe.any() else None,
+        "visible_lobe_texels": int(lobe.sum()),
         "rho_d_abs_error_mean": float(np.abs(fit.rho_d - gt.rho_d)[mask].mean()),
         "rho_s_abs_error_mean": float(np.abs(fit.rho_s - gt.rho_s)[mask].mean()),
         "texels": int(mask.sum()),

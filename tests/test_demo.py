@@ -38,6 +38,26 @@ def test_parameter_errors_zero_for_identical_and_measure_perturbations():
     assert parameter_errors(gt, tilted, mask)["normal_angle_deg_mean"] > 1
 
 
+def test_roughness_error_is_also_given_over_the_texels_with_a_visible_lobe():
+    """Brushed-metal's surround (ρs 0.05) must not hide how well the disc's lobe is resolved."""
+    from pipeline.demo import VISIBLE_LOBE_RHO_S, parameter_errors
+
+    gt = _maps()
+    shiny = np.zeros(gt.shape, bool)
+    shiny[: gt.shape[0] // 3] = True  # a third of the texels shiny, the rest barely specular
+    rho_s = np.where(shiny[..., None], 0.6, 0.05).astype(np.float32) * np.ones(3, np.float32)
+    gt = replace(gt, rho_s=rho_s)
+    # the fit doubles the roughness where the lobe is faint and gets it right where it shows
+    fit = replace(gt, alpha_x=np.where(shiny, gt.alpha_x, 2 * gt.alpha_x),
+                  alpha_y=np.where(shiny, gt.alpha_y, 2 * gt.alpha_y))
+    err = parameter_errors(gt, fit, np.ones(gt.shape, bool))
+    assert err["roughness_rel_error_median"] == pytest.approx(1.0, abs=1e-5)
+    assert err["roughness_rel_error_median_visible_lobe"] == pytest.approx(0.0, abs=1e-6)
+    assert err["visible_lobe_texels"] == int(shiny.sum()) and 0.05 < VISIBLE_LOBE_RHO_S <= 0.6
+    matte = parameter_errors(replace(gt, rho_s=np.zeros_like(rho_s)), fit, np.ones(gt.shape, bool))
+    assert matte["roughness_rel_error_median_visible_lobe"] is None and matte["visible_lobe_texels"] == 0
+
+
 def test_comparison_image_layout():
     from pipeline.demo import comparison_image
 
