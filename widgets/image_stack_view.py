@@ -15,6 +15,7 @@ from PySide6.QtWidgets import QDoubleSpinBox, QHBoxLayout, QLabel, QSlider, QVBo
 
 from widgets._qimage import linear_to_srgb8, rgb_to_qimage
 from widgets.image_canvas import ImageCanvas
+from widgets.steady_label import SteadyLabel
 
 ImageSource = np.ndarray | Callable[[], np.ndarray]
 
@@ -36,8 +37,9 @@ class ImageStackView(QWidget):
         self.exposure.setDecimals(3)
         self.exposure.setValue(1.0)
         self.exposure.setToolTip("Display gain applied to the linear values before sRGB encoding")
-        self.label = QLabel("")
-        self.label.setWordWrap(True)  # the photograph's line must not widen the window
+        # wraps, so the photograph's line never widens the window; a new photograph's caption
+        # repaints without relaying the window out (widgets/steady_label.py)
+        self.label = SteadyLabel("")
         self.readout = QLabel("")
         self.readout.setWordWrap(True)
         self.readout.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
