@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -111,7 +112,7 @@ def test_patterns_gallery_and_upload(window, qtbot):
     ctrl = window.state.virtual.controller
     expected = window.state.model.patterns_uint8()
     for k in (0, 15):
-        assert ctrl.slot_bytes(k) == expected[k].tobytes()
+        assert window.state.client.checksum(k) == zlib.crc32(expected[k].tobytes())  # read from the device
     # Rig ▸ Show pattern lights pattern 3 on the controller
     rig_panel = window.panels[Step.RIG]
     assert rig_panel.pattern_button.isEnabled() and rig_panel.pattern_spin.maximum() == 16

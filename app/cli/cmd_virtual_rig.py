@@ -17,12 +17,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="TCP port on 127.0.0.1 (default 0: a free port, printed)")
     serve.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal instead of TCP")
     serve.add_argument("--slots", type=int, default=64, help="pattern slots of the controller (default 64)")
+    serve.add_argument("--until-stdin-closes", action="store_true",
+                       help="also stop when standard input closes: the program that started this "
+                       "controller stops it by closing the pipe, or by exiting however it exits")
     serve.set_defaults(func=run_serve)
 
 
 def run_serve(args: argparse.Namespace) -> int:
     import signal
-    import time
+    import sys
+    import threading
 
     from pipeline.device import start_virtual_controller
     from pipeline.device.protocol import MAX_SLOTS
@@ -49,8 +53,12 @@ def run_serve(args: argparse.Namespace) -> int:
         print(f"virtual LED controller for rig {rig.name} ({rig.num_leds} LEDs, {args.slots} slots) "
               f"at {handle.url}", flush=True)
         print(f"connect with: --device {handle.url}   (Ctrl-C to stop)", flush=True)
-        while handle.running:
-            time.sleep(0.2)
+        closed = threading.Event()
+        if args.until_stdin_closes:
+            threading.Thread(target=lambda: (sys.stdin.buffer.read(), closed.set()), daemon=True,
+                             name="stdin-watch").start()
+        while handle.running and not closed.wait(0.2):
+            pass
     except KeyboardInterrupt:
         pass
     finally:

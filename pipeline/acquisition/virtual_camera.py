@@ -271,6 +271,13 @@ class TrackedController:
             self._previous, self._changed_at = self._state, time.monotonic()
         self._state = state
 
+    def __getattr__(self, name: str) -> Any:
+        # the rest of the client (device_info, url, checksum, ...) reads, it does not change the
+        # LEDs: every command that does is wrapped here
+        if name == "client":  # not set yet (copy, unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.client, name)
+
     def info(self) -> Any:
         return self.client.info()
 

@@ -28,6 +28,7 @@ from app.studio.panels.device_picker import DevicePicker, serial_port_entries
 from app.studio.parts import find
 from app.studio.rig_kind import rig_kind_html
 from app.studio.session_state import Step, StepState
+from app.studio.virtual_rig import open_virtual_rig
 from pipeline.errors import DeviceError
 from widgets.led_layout_view import LedLayoutView
 
@@ -87,21 +88,24 @@ def open_failure(url: str, exc: BaseException) -> ConnectError:
 
 
 def open_device(token, rig, url: str):
-    """Worker job: start the virtual controller when asked, open the client, read INFO/STATUS."""
+    """Worker job: start the virtual rig's controller process when asked (app/studio/virtual_rig.py),
+    open the client, read INFO/STATUS."""
     client_cls = find("LedControllerClient", DEVICE_MODULES, "Connecting to an LED controller")
-    handle = None
-    if url.strip().lower() == "virtual":
-        start = find("start_virtual_controller", DEVICE_MODULES, "The virtual rig")
-        handle = start(rig)
-        url = handle.url
+    handle = client = None
     try:
         try:
-            client = client_cls.open(url)
+            if url.strip().lower() == "virtual":  # its controller in a process of its own
+                client, handle = open_virtual_rig(rig, client_cls)
+                url = handle.url
+            else:
+                client = client_cls.open(url)
         except DeviceError as exc:
             raise open_failure(url, exc) from exc
         info = client.info()
         status = client.status()
     except BaseException:
+        if client is not None:
+            client.close()
         if handle is not None:
             handle.stop()
         raise
