@@ -144,7 +144,7 @@ class StudioState(QObject):
                 client.close()
             except Exception as exc:
                 log.warning("closing the device: %s", exc)
-        if virtual is not None:
-            virtual.stop()
+        if virtual is not None:  # the controller process ends without the GUI thread waiting for it
+            getattr(virtual, "stop_soon", virtual.stop)()
         self.set_device_patterns(None)
         self.device_changed.emit(None)

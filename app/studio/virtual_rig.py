@@ -68,12 +68,22 @@ class ControllerProcess:
     def running(self) -> bool:
         return self.proc.poll() is None
 
+    def _close_stdin(self) -> None:
+        stdin = self.proc.stdin
+        if stdin is not None and not stdin.closed:
+            with contextlib.suppress(OSError):
+                stdin.close()
+
+    def stop_soon(self) -> None:
+        """``stop()`` without waiting here: for the GUI thread (the child needs tens of ms to exit,
+        more on a loaded machine); a daemon thread reaps it, terminating or killing if it lingers."""
+        self._close_stdin()
+        threading.Thread(target=self.stop, daemon=True, name=f"controller-{self.pid}-stop").start()
+
     def stop(self) -> None:
         """Close the child's stdin (it stops by itself), then terminate or kill if it lingers."""
         proc = self.proc
-        if proc.stdin is not None and not proc.stdin.closed:
-            with contextlib.suppress(OSError):
-                proc.stdin.close()
+        self._close_stdin()
         try:
             proc.wait(STOP_TIMEOUT_S)
         except subprocess.TimeoutExpired:

@@ -372,7 +372,13 @@ class RigPanel(Panel):
 
         self._status_again = False
         self.ctx.run("status", job, on_return=lambda r: self._show_info(*r),
+                     on_error=lambda exc: self._status_failed(client, exc), report=False,
                      on_finish=self._status_read, context="Reading STATUS")
+
+    def _status_failed(self, client, exc: BaseException) -> None:
+        # a read that a disconnect (or a new connection) overtook says nothing about the device
+        if self.state.client is client:
+            self.ctx.sink.report(exc, "Reading STATUS", source="status")
 
     def _status_read(self) -> None:
         if self._status_again:
@@ -383,6 +389,7 @@ class RigPanel(Panel):
         # shown here is read again whenever the step is looked at (the client is thread-safe).
         super().showEvent(event)
         self.device_picker.refresh_once()  # the ports plugged in, listed in the background
+        self._watch_leds(read_status=False)  # what the LEDs did while another step was shown
         self.refresh_status()
 
     # -- tests -------------------------------------------------------------------------
@@ -432,14 +439,17 @@ class RigPanel(Panel):
             self.pattern_spin.setRange(1, model.num_patterns)
         self.pattern_button.setEnabled(model is not None and self.state.client is not None)
 
-    def _watch_leds(self) -> None:
+    def _watch_leds(self, read_status: bool = True) -> None:
         virtual = self.state.virtual
-        if virtual is None or self.layout_view.rig is None:
+        # hidden, the layout is not drawn again (a capture changes the LEDs every photograph:
+        # redrawing 640-10,240 LEDs was a fifth of the GUI thread's work while capturing);
+        # showEvent catches up
+        if virtual is None or self.layout_view.rig is None or not self.isVisible():
             return
         state = virtual.controller.led_state()
         if self.layout_view.values is None or not np.array_equal(state, self.layout_view.values):
             self.layout_view.set_values(state)
-            if self.isVisible():
+            if read_status:
                 self.refresh_status()  # the STATUS text follows the layout
 
     def _hovered(self, index: int) -> None:
