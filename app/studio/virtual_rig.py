@@ -33,6 +33,7 @@ log = logging.getLogger("lumistage.studio.virtual_rig")
 
 READY_TIMEOUT_S = 30.0  # a cold start under load imports numpy and the rig code first
 STOP_TIMEOUT_S = 5.0
+CHILD_NICENESS = 10
 URL_LINE = re.compile(r"connect with: --device (\S+)")
 
 
@@ -155,6 +156,11 @@ def start_controller_process(rig: Any, slots: int = 64,
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 env=env)
+        # below the studio's priority: its start (an interpreter importing numpy, ~0.3 s of CPU)
+        # ran alongside the window's first paint and took the GUI thread's core on a loaded
+        # machine; afterwards it sleeps but for the few replies of each photograph
+        with contextlib.suppress(AttributeError, OSError):  # no setpriority on Windows
+            os.setpriority(os.PRIO_PROCESS, proc.pid, CHILD_NICENESS)
         try:
             url = _wait_for_url(proc, time.monotonic() + ready_timeout_s)
         except BaseException:
