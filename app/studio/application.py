@@ -55,6 +55,13 @@ def preload_with_splash(app: QApplication) -> None:
             headless_renderer()
         except Exception:  # no EGL: the viewport says so when it is shown
             pass
+    # The preloaded libraries leave ~330,000 objects for the collector; a full collection of them
+    # took 76-372 ms (on whichever thread allocated: the GUI thread too) during the preload.
+    # Collected once here, behind the splash, then frozen: later full collections skip them.
+    import gc
+
+    gc.collect()
+    gc.freeze()
     splash.close()
 
 

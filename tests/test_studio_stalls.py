@@ -1,4 +1,5 @@
-"""SteadyLabel: a caption that changes per photograph repaints without relaying the window out."""
+"""What keeps the GUI thread free: a caption that changes per photograph repaints without relaying
+the window out (SteadyLabel); the preloaded objects frozen out of later full collections."""
 
 from __future__ import annotations
 
@@ -65,3 +66,17 @@ def test_text_that_needs_more_lines_gets_them_and_fits(qtbot, qapp):
     top.resize(160, 400)  # narrower: still every line shown
     qtbot.waitUntil(lambda: text_problems(top) == [])
     assert label.height() >= label.heightForWidth(label.width())
+
+
+def test_the_preload_leaves_nothing_for_a_long_full_collection(qapp, monkeypatch):
+    # what the splash preloads is collected once and frozen: a later full collection on the GUI
+    # thread walks only what the studio made since (76-372 ms for all of it, docs/studio.md)
+    import gc
+
+    from app.studio import application, main_window
+
+    monkeypatch.setattr(main_window, "preload", lambda say: say("nothing to load in this test"))
+    monkeypatch.setattr(gc, "freeze", lambda: frozen.append(len(gc.get_objects())))
+    frozen: list[int] = []
+    application.preload_with_splash(qapp)
+    assert len(frozen) == 1 and frozen[0] > 0
