@@ -104,13 +104,13 @@ class ControllerProcess:
         self.stop()
 
 
-def _drain(stream: IO[bytes], pid: int) -> None:
+def _drain(stream: IO[bytes], pid: int, level: int) -> None:
     """The child's later output into the studio's log (a full pipe would block the child)."""
     with contextlib.suppress(OSError, ValueError):  # closed under us when the studio exits
         for raw in stream:
             line = raw.decode("utf-8", "replace").rstrip()
             if line:
-                log.info("controller process %d: %s", pid, line)
+                log.log(level, "controller process %d: %s", pid, line)
 
 
 def _wait_for_url(proc: subprocess.Popen, deadline: float) -> str:
@@ -168,9 +168,11 @@ def start_controller_process(rig: Any, slots: int = 64,
                 proc.kill()
                 proc.wait()
             raise
-    for stream in (proc.stdout, proc.stderr):  # stdout was read by its fd only: nothing buffered
+    # stdout was read by its fd only, nothing is buffered; it says only "stopped" from now on,
+    # stderr says what went wrong
+    for stream, level in ((proc.stdout, logging.DEBUG), (proc.stderr, logging.WARNING)):
         if stream is not None:
-            threading.Thread(target=_drain, args=(stream, proc.pid), daemon=True,
+            threading.Thread(target=_drain, args=(stream, proc.pid, level), daemon=True,
                              name=f"controller-{proc.pid}-output").start()
     log.info("virtual rig: controller process %d serves %s", proc.pid, url)
     return ControllerProcess(proc, url)
