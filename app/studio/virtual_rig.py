@@ -178,13 +178,22 @@ def start_controller_process(rig: Any, slots: int = 64,
     return ControllerProcess(proc, url)
 
 
-def open_virtual_rig(rig: Any, client_cls: Any, timeout: float = 1.0) -> tuple[Any, ControllerProcess]:
+def open_virtual_rig(rig: Any, client_cls: Any, timeout: float = 1.0) -> tuple[Any, Any]:
     """The controller process for ``rig`` and a client to it that remembers what it showed.
 
     Returns (client, process); ``process.controller`` is that client (its ``led_state`` is what the
-    virtual camera photographs)."""
+    virtual camera photographs). Off POSIX: the in-process controller's handle instead."""
     from pipeline.acquisition.virtual_camera import TrackedController
 
+    if os.name != "posix":  # no select() on pipes there: the in-process controller, as before
+        from pipeline.device import start_virtual_controller
+
+        handle = start_virtual_controller(rig)
+        try:
+            return client_cls.open(handle.url, timeout=timeout), handle
+        except BaseException:
+            handle.stop()
+            raise
     process = start_controller_process(rig)
     try:
         client = TrackedController(client_cls.open(process.url, timeout=timeout), rig.num_leds)
