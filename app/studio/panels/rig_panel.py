@@ -28,6 +28,7 @@ from app.studio.panels.device_picker import DevicePicker, serial_port_entries
 from app.studio.parts import find
 from app.studio.rig_kind import rig_kind_html
 from app.studio.session_state import Step, StepState
+from app.studio.virtual_rig import open_virtual_rig
 from pipeline.errors import DeviceError
 from widgets.led_layout_view import LedLayoutView
 
@@ -87,21 +88,24 @@ def open_failure(url: str, exc: BaseException) -> ConnectError:
 
 
 def open_device(token, rig, url: str):
-    """Worker job: start the virtual controller when asked, open the client, read INFO/STATUS."""
+    """Worker job: start the virtual rig's controller process when asked (app/studio/virtual_rig.py),
+    open the client, read INFO/STATUS."""
     client_cls = find("LedControllerClient", DEVICE_MODULES, "Connecting to an LED controller")
-    handle = None
-    if url.strip().lower() == "virtual":
-        start = find("start_virtual_controller", DEVICE_MODULES, "The virtual rig")
-        handle = start(rig)
-        url = handle.url
+    handle = client = None
     try:
         try:
-            client = client_cls.open(url)
+            if url.strip().lower() == "virtual":  # its controller in a process of its own
+                client, handle = open_virtual_rig(rig, client_cls)
+                url = handle.url
+            else:
+                client = client_cls.open(url)
         except DeviceError as exc:
             raise open_failure(url, exc) from exc
         info = client.info()
         status = client.status()
     except BaseException:
+        if client is not None:
+            client.close()
         if handle is not None:
             handle.stop()
         raise
@@ -368,7 +372,13 @@ class RigPanel(Panel):
 
         self._status_again = False
         self.ctx.run("status", job, on_return=lambda r: self._show_info(*r),
+                     on_error=lambda exc: self._status_failed(client, exc), report=False,
                      on_finish=self._status_read, context="Reading STATUS")
+
+    def _status_failed(self, client, exc: BaseException) -> None:
+        # a read that a disconnect (or a new connection) overtook says nothing about the device
+        if self.state.client is client:
+            self.ctx.sink.report(exc, "Reading STATUS", source="status")
 
     def _status_read(self) -> None:
         if self._status_again:
@@ -379,6 +389,7 @@ class RigPanel(Panel):
         # shown here is read again whenever the step is looked at (the client is thread-safe).
         super().showEvent(event)
         self.device_picker.refresh_once()  # the ports plugged in, listed in the background
+        self._watch_leds(read_status=False)  # what the LEDs did while another step was shown
         self.refresh_status()
 
     # -- tests -------------------------------------------------------------------------
@@ -428,14 +439,17 @@ class RigPanel(Panel):
             self.pattern_spin.setRange(1, model.num_patterns)
         self.pattern_button.setEnabled(model is not None and self.state.client is not None)
 
-    def _watch_leds(self) -> None:
+    def _watch_leds(self, read_status: bool = True) -> None:
         virtual = self.state.virtual
-        if virtual is None or self.layout_view.rig is None:
+        # hidden, the layout is not drawn again (a capture changes the LEDs every photograph:
+        # redrawing 640-10,240 LEDs was a fifth of the GUI thread's work while capturing);
+        # showEvent catches up
+        if virtual is None or self.layout_view.rig is None or not self.isVisible():
             return
         state = virtual.controller.led_state()
         if self.layout_view.values is None or not np.array_equal(state, self.layout_view.values):
             self.layout_view.set_values(state)
-            if self.isVisible():
+            if read_status:
                 self.refresh_status()  # the STATUS text follows the layout
 
     def _hovered(self, index: int) -> None:
