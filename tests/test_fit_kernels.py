@@ -198,19 +198,27 @@ def test_warm_up_compiles_every_kernel_for_float32() -> None:
         assert any("float32" in str(sig) for sig in kernel.signatures), kernel
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_projected_kernels_match_torch(mini_rig, dtype: torch.dtype) -> None:
-    """Measurements W m (the refinement's residual): the kernels sum into W's rows."""
+@pytest.mark.parametrize("dtype,w_dtype", [(torch.float32, torch.float64), (torch.float64, torch.float64),
+                                            (torch.float32, torch.float32), (torch.float64, torch.float32)])
+def test_projected_kernels_match_torch(mini_rig, dtype: torch.dtype, w_dtype: torch.dtype) -> None:
+    """Measurements W m (the refinement's residual): the kernels sum into W's rows, in float64
+    or block by block in float32 (the engines' Wᵀ, projection_for_kernels) into float64 totals."""
+    from pipeline.fit.engines.compiled import projection_for_kernels
+
     geo, frame, p, _ = _problem(mini_rig, 30, dtype, seed=9)
     gen = torch.Generator().manual_seed(10)
-    w = torch.rand(16, mini_rig.num_leds, generator=gen, dtype=dtype)
+    # W as float32 holds it (the kernels' float32 Wᵀ loses nothing of it), compared in `dtype`
+    w = torch.rand(16, mini_rig.num_leds, generator=gen).to(dtype)
     b = torch.rand(30, 16, generator=gen, dtype=dtype)
     terms = project(evaluate(geo, frame, p.alpha_x, p.alpha_y, p.rho_d, p.rho_s), w)
     ref, ref_jtj, ref_g = _reference(terms, p, b)
     arrays = geo.kernel_arrays()
     params = [t.double().numpy() for t in (frame, p.alpha_x, p.alpha_y, p.rho_d, p.rho_s)]
-    pt = w.t().double().contiguous().numpy()
-    tol = 3e-5 if dtype == torch.float32 else 1e-10
+    pt = w.t().to(w_dtype).contiguous().numpy()
+    if w_dtype == torch.float32:
+        assert np.array_equal(pt, projection_for_kernels(w))
+    # float32 blocks of 256 LEDs: a few float32 roundings of the block's terms, not 1e-10
+    tol = 3e-5 if dtype == torch.float32 else (1e-10 if w_dtype == torch.float64 else 2e-6)
     out, jtj, g = np.empty(6), np.empty((7, 7)), np.empty(7)
     for i in range(30):
         kernels.point_gram_projected(i, *arrays, b.numpy(), pt, *(a_[i] for a_ in params[:3]), out)

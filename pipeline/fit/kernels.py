@@ -174,7 +174,9 @@ def _jacobian_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, rd,
 @njit(inline=True)
 def _project2(md, ms, m, j0, pt, pd, ps):  # pragma: no cover
     """pd += Wᵀ-weighted Md, ps += Ms over a block: pd[q] += Σ_t pt[j0 + t, q] md[t] (t < m),
-    four LEDs per update of the accumulators (2x fewer loads and stores than one at a time)."""
+    four LEDs per update of the accumulators (2x fewer loads and stores than one at a time).
+    The products and sums are in the dtype of md, ms, pt and pd (the block's partial sums:
+    float32 with the kernels' float32 Wᵀ, see _add_block)."""
     k = pt.shape[1]
     t = 0
     while t + 4 <= m:
@@ -196,7 +198,7 @@ def _project2(md, ms, m, j0, pt, pd, ps):  # pragma: no cover
 @njit(inline=True)
 def _project7(e, m, j0, pt, pj):  # pragma: no cover
     """pj[a, q] += Σ_t pt[j0 + t, q] e[a, t] for the seven rows of a block (t < m), four LEDs
-    per update of the accumulators."""
+    per update of the accumulators; in the dtype of e, pt and pj (as _project2)."""
     k = pt.shape[1]
     t = 0
     while t + 4 <= m:
@@ -224,6 +226,19 @@ def _project7(e, m, j0, pt, pj):  # pragma: no cover
             for a in range(7):
                 pj[a, q] += w * e[a, t]
         t += 1
+
+
+@njit(inline=True)
+def _add_block(part, total):  # pragma: no cover
+    """total += part (rows x k) and part = 0: a block's partial sums of the projection, in W's
+    precision (float32: half the bytes of Wᵀ to stream and twice the lanes per multiply-add),
+    into the float64 totals that the Gram entries and normal equations are formed from. A
+    block's sum runs over at most LED_BLOCK LEDs, so its rounding stays near float32's 6e-8
+    relative to the block's terms."""
+    for a in range(part.shape[0]):
+        for q in range(part.shape[1]):
+            total[a, q] += np.float64(part[a, q])
+            part[a, q] = 0
 
 
 @njit
@@ -254,26 +269,30 @@ def point_gram(i, wi, h, wo, led_factor, spec_factor, y, f, ax, ay, out):  # pra
 
 @njit
 def point_gram_projected(i, wi, h, wo, led_factor, spec_factor, y, pt, f, ax, ay, out):  # pragma: no cover
-    """point_gram of the measurements W m: bases W Md, W Ms with pt = Wᵀ (c, k), y (N, k)."""
+    """point_gram of the measurements W m: bases W Md, W Ms with pt = Wᵀ (c, k), y (N, k).
+    Each LED block is projected in pt's precision (_add_block), the totals are float64."""
     k = pt.shape[1]
-    pd, ps = np.zeros(k), np.zeros(k)
+    tot = np.zeros((2, k))
+    part = np.zeros((2, k), pt.dtype)
     visible, point = _point_setup(i, wo, f, ax, ay)[:2]
     f9, ax2, ay2 = _frame9(f), ax * ax, ay * ay
     c = wi.shape[2]
-    md, ms = np.empty(LED_BLOCK), np.empty(LED_BLOCK)
+    md, ms = np.empty(LED_BLOCK, pt.dtype), np.empty(LED_BLOCK, pt.dtype)
     if visible:
         for j0 in range(0, c, LED_BLOCK):
             j1 = min(c, j0 + LED_BLOCK)
             _model_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, point, md, ms)
-            _project2(md, ms, j1 - j0, j0, pt, pd, ps)
+            _project2(md, ms, j1 - j0, j0, pt, part[0], part[1])
+            _add_block(part, tot)
     saa = sab = sbb = say = sby = syy = 0.0
     for q in range(k):
         yq = np.float64(y[i, q])
-        saa += pd[q] * pd[q]
-        sab += pd[q] * ps[q]
-        sbb += ps[q] * ps[q]
-        say += pd[q] * yq
-        sby += ps[q] * yq
+        pd, ps = tot[0, q], tot[1, q]
+        saa += pd * pd
+        sab += pd * ps
+        sbb += ps * ps
+        say += pd * yq
+        sby += ps * yq
         syy += yq * yq
     out[0], out[1], out[2], out[3], out[4], out[5] = saa, sab, sbb, say, sby, syy
 
@@ -336,18 +355,21 @@ def point_normal_equations(i, wi, h, wo, led_factor, spec_factor, y, f, ax, ay, 
 def point_normal_equations_projected(i, wi, h, wo, led_factor, spec_factor, y, pt, f, ax, ay, rd, rs,
                                      jtj, g):  # pragma: no cover
     """point_normal_equations of the measurements W m (pt = Wᵀ (c, k), y (N, k)): J = W ∂m.
-    The model's W m is ρd (W Md) + ρs (W Ms), two of the seven projected rows."""
+    The model's W m is ρd (W Md) + ρs (W Ms), two of the seven projected rows. Blocks are
+    projected in pt's precision (_add_block); JᵀJ and Jᵀr are formed in float64."""
     k = pt.shape[1]
     pj = np.zeros((7, k))
+    part = np.zeros((7, k), pt.dtype)
     visible, point, dx, dy, dz, dax, day = _point_setup(i, wo, f, ax, ay)
     f9, ax2, ay2, dpo = _frame9(f), ax * ax, ay * ay, (dx, dy, dz, dax, day)
     c = wi.shape[2]
-    e = np.empty((7, LED_BLOCK))
+    e = np.empty((7, LED_BLOCK), pt.dtype)  # computed in float64, stored in W's precision
     if visible:
         for j0 in range(0, c, LED_BLOCK):
             j1 = min(c, j0 + LED_BLOCK)
             _jacobian_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, rd, rs, point, dpo, e)
-            _project7(e, j1 - j0, j0, pt, pj)
+            _project7(e, j1 - j0, j0, pt, part)
+            _add_block(part, pj)
     for a in range(7):
         acc = 0.0
         for q in range(k):

@@ -28,10 +28,15 @@ COMPILED_BLOCK_ELEMENTS = 1 << 19
 
 
 def projection_for_kernels(projection: torch.Tensor | None) -> np.ndarray:
-    """Wᵀ (c, k) as the kernels take it, float64; shape (0, 0) for no projection."""
+    """Wᵀ (c, k) as the kernels take it, float32; shape (0, 0) for no projection.
+
+    float32 loses nothing of W (the uint8 patterns / 255 times saturation weights are float32
+    already) and halves what the projected kernels stream per point and iteration (10,240 x
+    32 x 4 B = 1.3 MB on kang2018); they project each LED block in float32 and sum the blocks
+    in float64 (kernels._add_block)."""
     if projection is None:
-        return np.zeros((0, 0))
-    return projection.t().to(torch.float64).contiguous().numpy()
+        return np.zeros((0, 0), np.float32)
+    return projection.t().to(torch.float32).contiguous().numpy()
 
 
 class CompiledCpuEngine:
