@@ -217,8 +217,9 @@ def test_projected_kernels_match_torch(mini_rig, dtype: torch.dtype, w_dtype: to
     pt = w.t().to(w_dtype).contiguous().numpy()
     if w_dtype == torch.float32:
         assert np.array_equal(pt, projection_for_kernels(w))
-    # float32 blocks of 256 LEDs: a few float32 roundings of the block's terms, not 1e-10
-    tol = 3e-5 if dtype == torch.float32 else (1e-10 if w_dtype == torch.float64 else 2e-6)
+    # with float32 Wᵀ the blocks are computed in float32 (sharp lobes turn h's rounding into
+    # ~1e-5 of Ms), the accuracy of float32 geometry, the reconstruction's
+    tol = 3e-5 if torch.float32 in (dtype, w_dtype) else 1e-10
     out, jtj, g = np.empty(6), np.empty((7, 7)), np.empty(7)
     for i in range(30):
         kernels.point_gram_projected(i, *arrays, b.numpy(), pt, *(a_[i] for a_ in params[:3]), out)

@@ -97,6 +97,12 @@ def _frame9(f):  # pragma: no cover
     return f[0, 0], f[0, 1], f[0, 2], f[1, 0], f[1, 1], f[1, 2], f[2, 0], f[2, 1], f[2, 2]
 
 
+@njit(inline=True)
+def _cast9(f9, dt):  # pragma: no cover
+    return (dt(f9[0]), dt(f9[1]), dt(f9[2]), dt(f9[3]), dt(f9[4]), dt(f9[5]), dt(f9[6]), dt(f9[7]),
+            dt(f9[8]))
+
+
 # LEDs per block of the two-pass kernels below: a first, branch-free pass puts the per-LED
 # terms of a block into small buffers (vectorised over LEDs), a second one reduces them; the
 # buffers (7 x 256 float64, 14 KB) stay in the L1 cache
@@ -108,25 +114,29 @@ def _model_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, point,
                  ):  # pragma: no cover
     """Md, Ms of point i under LEDs j0 <= j < j1 into md[j - j0], ms[j - j0] (model.evaluate's
     formulas; f9 = the frame's rows t, b, n as 9 scalars), without branches: an LED below the
-    point's horizon gets 0 by a mask, so that the loop vectorises."""
-    t0, t1, t2, b0, b1, b2, n0, n1, n2 = f9
-    inv_ax2, inv_ay2 = 1.0 / ax2, 1.0 / ay2
+    point's horizon gets 0 by a mask, so that the loop vectorises. Computed in the dtype of
+    md and ms (float64, or float32 for the projected kernels: twice the lanes, see _add_block)."""
+    dt = md.dtype.type
+    t0, t1, t2, b0, b1, b2, n0, n1, n2 = _cast9(f9, dt)
+    ax2_, ay2_, point_ = dt(ax2), dt(ay2), dt(point)
+    inv_ax2, inv_ay2 = dt(1.0) / ax2_, dt(1.0) / ay2_
+    one, two, zero, eps, inv_pi = dt(1.0), dt(2.0), dt(0.0), dt(1e-6), dt(_INV_PI)
     for j in range(j0, j1):
-        x0, x1, x2 = np.float64(wi[i, 0, j]), np.float64(wi[i, 1, j]), np.float64(wi[i, 2, j])
-        g0, g1, g2 = np.float64(h[i, 0, j]), np.float64(h[i, 1, j]), np.float64(h[i, 2, j])
+        x0, x1, x2 = dt(wi[i, 0, j]), dt(wi[i, 1, j]), dt(wi[i, 2, j])
+        g0, g1, g2 = dt(h[i, 0, j]), dt(h[i, 1, j]), dt(h[i, 2, j])
         wz = n0 * x0 + n1 * x1 + n2 * x2
-        lit = 1.0 if wz > 0 else 0.0
+        lit = one if wz > zero else zero
         wx = t0 * x0 + t1 * x1 + t2 * x2
         wy = b0 * x0 + b1 * x1 + b2 * x2
         hx = t0 * g0 + t1 * g1 + t2 * g2
         hy = b0 * g0 + b1 * g1 + b2 * g2
         hz = n0 * g0 + n1 * g1 + n2 * g2
         s = hx * hx * inv_ax2 + hy * hy * inv_ay2 + hz * hz
-        wzc = max(wz, 1e-6)
-        a2i = (ax2 * wx * wx + ay2 * wy * wy) / (wzc * wzc)
-        g1i = 2.0 / (1.0 + math.sqrt(1.0 + a2i))
-        md[j - j0] = lit * led_factor[i, j] * wz * _INV_PI
-        ms[j - j0] = lit * spec_factor[i, j] * g1i / (s * s) * point
+        wzc = max(wz, eps)
+        a2i = (ax2_ * wx * wx + ay2_ * wy * wy) / (wzc * wzc)
+        g1i = two / (one + math.sqrt(one + a2i))
+        md[j - j0] = lit * dt(led_factor[i, j]) * wz * inv_pi
+        ms[j - j0] = lit * dt(spec_factor[i, j]) * g1i / (s * s) * point_
 
 
 @njit(inline=True)
@@ -134,40 +144,43 @@ def _jacobian_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, rd,
                     ):  # pragma: no cover
     """e[0..4, j - j0] = ∂(ρd Md + ρs Ms)/∂(ω_t, ω_b, ω_n, ln αx, ln αy), e[5] = Md, e[6] = Ms
     for LEDs j0 <= j < j1 (model.evaluate's formulas; ∂/∂ρd, ∂/∂ρs are Md, Ms; dpo: _point_setup's
-    ωo parts), without branches as _model_block."""
-    t0, t1, t2, b0, b1, b2, n0, n1, n2 = f9
-    dpo_x, dpo_y, dpo_z, dpo_ax, dpo_ay = dpo
-    inv_ax2, inv_ay2 = 1.0 / ax2, 1.0 / ay2
+    ωo parts), without branches as _model_block, in the dtype of e."""
+    dt = e.dtype.type
+    t0, t1, t2, b0, b1, b2, n0, n1, n2 = _cast9(f9, dt)
+    dpo_x, dpo_y, dpo_z, dpo_ax, dpo_ay = dt(dpo[0]), dt(dpo[1]), dt(dpo[2]), dt(dpo[3]), dt(dpo[4])
+    ax2_, ay2_, rd_, rs_, point_ = dt(ax2), dt(ay2), dt(rd), dt(rs), dt(point)
+    one, zero, eps, inv_pi = dt(1.0), dt(0.0), dt(1e-6), dt(_INV_PI)
+    inv_ax2, inv_ay2 = one / ax2_, one / ay2_
     for j in range(j0, j1):
-        x0, x1, x2 = np.float64(wi[i, 0, j]), np.float64(wi[i, 1, j]), np.float64(wi[i, 2, j])
-        g0, g1, g2 = np.float64(h[i, 0, j]), np.float64(h[i, 1, j]), np.float64(h[i, 2, j])
+        x0, x1, x2 = dt(wi[i, 0, j]), dt(wi[i, 1, j]), dt(wi[i, 2, j])
+        g0, g1, g2 = dt(h[i, 0, j]), dt(h[i, 1, j]), dt(h[i, 2, j])
         wz = n0 * x0 + n1 * x1 + n2 * x2
-        lit = 1.0 if wz > 0 else 0.0
+        lit = one if wz > zero else zero
         wx = t0 * x0 + t1 * x1 + t2 * x2
         wy = b0 * x0 + b1 * x1 + b2 * x2
         hx = t0 * g0 + t1 * g1 + t2 * g2
         hy = b0 * g0 + b1 * g1 + b2 * g2
         hz = n0 * g0 + n1 * g1 + n2 * g2
-        lf = lit * led_factor[i, j]
-        inv_s = 1.0 / (hx * hx * inv_ax2 + hy * hy * inv_ay2 + hz * hz)
-        wzc = max(wz, 1e-6)
-        inv_wz2 = 1.0 / (wzc * wzc)
-        a2i = (ax2 * wx * wx + ay2 * wy * wy) * inv_wz2
-        sqi = math.sqrt(1.0 + a2i)
-        ms = lit * spec_factor[i, j] * 2.0 / (1.0 + sqi) * (inv_s * inv_s) * point
-        u = 4.0 * inv_s
-        gi = -1.0 / (sqi * (1.0 + sqi))
+        lf = lit * dt(led_factor[i, j])
+        inv_s = one / (hx * hx * inv_ax2 + hy * hy * inv_ay2 + hz * hz)
+        wzc = max(wz, eps)
+        inv_wz2 = one / (wzc * wzc)
+        a2i = (ax2_ * wx * wx + ay2_ * wy * wy) * inv_wz2
+        sqi = math.sqrt(one + a2i)
+        ms = lit * dt(spec_factor[i, j]) * dt(2.0) / (one + sqi) * (inv_s * inv_s) * point_
+        u = dt(4.0) * inv_s
+        gi = -one / (sqi * (one + sqi))
         gw = gi / wzc
         giw = gi * inv_wz2
-        spec = ms * rs
-        diff = lf * rd * _INV_PI
+        spec = ms * rs_
+        diff = lf * rd_ * inv_pi
         k = j - j0
-        e[0, k] = spec * (u * hy * hz * (1.0 - inv_ay2) + gw * wy * (ay2 + a2i) + dpo_x) - diff * wy
-        e[1, k] = spec * (u * hx * hz * (inv_ax2 - 1.0) - gw * wx * (ax2 + a2i) + dpo_y) + diff * wx
-        e[2, k] = spec * (u * hx * hy * (inv_ay2 - inv_ax2) + gi * wx * wy * (ax2 - ay2) * inv_wz2 + dpo_z)
-        e[3, k] = spec * (u * hx * hx * inv_ax2 + giw * ax2 * wx * wx + dpo_ax)
-        e[4, k] = spec * (u * hy * hy * inv_ay2 + giw * ay2 * wy * wy + dpo_ay)
-        e[5, k] = lf * wz * _INV_PI
+        e[0, k] = spec * (u * hy * hz * (one - inv_ay2) + gw * wy * (ay2_ + a2i) + dpo_x) - diff * wy
+        e[1, k] = spec * (u * hx * hz * (inv_ax2 - one) - gw * wx * (ax2_ + a2i) + dpo_y) + diff * wx
+        e[2, k] = spec * (u * hx * hy * (inv_ay2 - inv_ax2) + gi * wx * wy * (ax2_ - ay2_) * inv_wz2 + dpo_z)
+        e[3, k] = spec * (u * hx * hx * inv_ax2 + giw * ax2_ * wx * wx + dpo_ax)
+        e[4, k] = spec * (u * hy * hy * inv_ay2 + giw * ay2_ * wy * wy + dpo_ay)
+        e[5, k] = lf * wz * inv_pi
         e[6, k] = ms
 
 
@@ -363,7 +376,7 @@ def point_normal_equations_projected(i, wi, h, wo, led_factor, spec_factor, y, p
     visible, point, dx, dy, dz, dax, day = _point_setup(i, wo, f, ax, ay)
     f9, ax2, ay2, dpo = _frame9(f), ax * ax, ay * ay, (dx, dy, dz, dax, day)
     c = wi.shape[2]
-    e = np.empty((7, LED_BLOCK), pt.dtype)  # computed in float64, stored in W's precision
+    e = np.empty((7, LED_BLOCK), pt.dtype)  # the block's terms, computed in W's precision
     if visible:
         for j0 in range(0, c, LED_BLOCK):
             j1 = min(c, j0 + LED_BLOCK)
