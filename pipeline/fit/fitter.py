@@ -117,8 +117,10 @@ def _entry_weights(rgb: torch.Tensor, saturation: float | None, given: torch.Ten
 
     ``given`` (n, c): the capture's own weights (0 where a measurement was saturated)."""
     # one sum tells whether any entry is NaN or infinite (a finite sum: none is); the
-    # per-entry test and the cleaned copy only for the chunks that have some
-    if bool(torch.isfinite(rgb.sum(dtype=torch.float64))):
+    # per-entry test and the cleaned copy only for the chunks that have some, or whose
+    # float32 sum overflows (then the exact test decides). float32: torch's float64 sum of
+    # a float32 tensor is 20x slower (100 ms for 410 kang2018 points, 1 thread)
+    if bool(torch.isfinite(rgb.sum())):
         finite = torch.ones(rgb.shape[0], rgb.shape[2], dtype=torch.bool, device=rgb.device)
         clean = rgb
     else:
@@ -172,7 +174,10 @@ def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: tor
     ref = torch.linalg.vector_norm(geo.led_factor * torch.clamp(geo.wi[:, 2], min=0), dim=-1) / math.pi
     ref = ref * (geo.wo[:, 2] > 0)
     dark = torch.linalg.vector_norm(grey, dim=-1) <= DARK_RATIO * ref
-    few = ((weight > 0) & (geo.led_factor > 0)).sum(dim=-1) < 8
+    if everything:  # the count of lit LEDs as a float sum (exact below 2^24): 5x faster than a bool one
+        few = (geo.led_factor > 0).to(dt).sum(dim=-1) < 8
+    else:
+        few = ((weight > 0) & (geo.led_factor > 0)).sum(dim=-1) < 8
     flags[dark] |= int(FitFlags.DARK)
     flags[few & ~dark] |= int(FitFlags.FEW_SAMPLES)
     fit_idx = torch.nonzero(~dark & ~few).squeeze(-1)
