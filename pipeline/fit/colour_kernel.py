@@ -93,6 +93,7 @@ def colour_points(idx, wi, h, wo, led_factor, spec_factor, y, pt, frames, alphas
                 hx = t0 * g0 + t1 * g1 + t2 * g2
                 hy = b0 * g0 + b1 * g1 + b2 * g2
                 v = hx * hx / ax2 + hy * hy / ay2 + hz * hz
-                seen = led_factor[i, j] > 0 and wz > 0 and hz > 0
+                # & and a select, not `and`'s branches: the loop vectorises (half the pass's time)
+                seen = (led_factor[i, j] > 0) & (wz > 0) & (hz > 0)
                 smin = min(smin, v if seen else math.inf)
             s_min[k] = smin
