@@ -340,25 +340,29 @@ def point_normal_equations(i, wi, h, wo, led_factor, spec_factor, y, f, ax, ay, 
     if not visible:
         return
     c = wi.shape[2]
-    e = np.empty((7, LED_BLOCK))
-    r = np.empty(LED_BLOCK)
+    # the block's terms and its 35 dot products in the geometry's precision (float32 for a
+    # reconstruction: twice the lanes), each block's sums added to the float64 totals; only
+    # the step direction depends on them, the cost that accepts a step is float64 (point_gram)
+    e = np.empty((7, LED_BLOCK), wi.dtype)
+    r = np.empty(LED_BLOCK, wi.dtype)
+    zero = wi.dtype.type(0.0)
     for j0 in range(0, c, LED_BLOCK):
         j1 = min(c, j0 + LED_BLOCK)
         m = j1 - j0
         _jacobian_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, rd, rs, point, dpo, e)
         for t in range(m):
-            r[t] = rd * e[5, t] + rs * e[6, t] - np.float64(y[i, j0 + t])
+            r[t] = rd * np.float64(e[5, t]) + rs * np.float64(e[6, t]) - np.float64(y[i, j0 + t])
         # 28 + 7 dot products over the block, each a vectorised reduction
         for a in range(7):
-            acc = 0.0
+            acc = zero
             for t in range(m):
                 acc += e[a, t] * r[t]
-            g[a] += acc
+            g[a] += np.float64(acc)
             for b in range(a, 7):
-                acc = 0.0
+                acc = zero
                 for t in range(m):
                     acc += e[a, t] * e[b, t]
-                jtj[a, b] += acc
+                jtj[a, b] += np.float64(acc)
     for a in range(7):
         for b in range(a + 1, 7):
             jtj[b, a] = jtj[a, b]
