@@ -202,3 +202,21 @@ def test_shared_geometry_and_coarse_only_lm(gt_rig) -> None:
     assert np.all(coarse.iterations <= own.iterations)  # the fine stage's iterations are not spent
     with pytest.raises(LumistageError, match="geometry"):
         fit_lumitexels(gt_rig, lum[:-1], pos[:-1], geometry=geo)
+
+
+def test_entry_weights_when_the_float32_sum_overflows() -> None:
+    """The chunk's finiteness test is a float32 sum: one that overflows on finite values goes
+    to the exact per-entry test, so only the NaN or infinite entries are left out."""
+    from pipeline.fit.fitter import _entry_weights
+
+    # finite, but their float32 sum is inf (distinct values: no plateau of clipped highlights)
+    rgb = 3e37 * (1 + torch.rand(3, 3, 40, generator=torch.Generator().manual_seed(0)))
+    weight, _, invalid = _entry_weights(rgb, saturation=None)
+    assert not bool(torch.isfinite(rgb.sum())) and bool(torch.isfinite(rgb).all())
+    assert torch.equal(weight, torch.ones(3, 40)) and not invalid.any()
+    rgb[1, 2, 7] = float("nan")
+    rgb[2, 0, 9] = float("inf")
+    weight, saturated, invalid = _entry_weights(rgb, saturation=None)
+    assert not saturated.any() and invalid.tolist() == [False, True, True]
+    assert weight[1, 7] == 0 and weight[2, 9] == 0 and float(weight.sum()) == 3 * 40 - 2
+

@@ -17,8 +17,10 @@ Each has a ``_projected`` variant for residuals of linear measurements W m (the
 refinement against the photographs, pipeline.fit.refine): the per-LED terms are summed
 into W's k rows on the fly.
 
-Reductions are accumulated in float64 whatever the input precision, so the cost of a
-float32 fit is still resolved at the noise-free optimum. Kernels release the GIL;
+Reductions over all LEDs are accumulated in float64 whatever the input precision (the
+sums over one block of LEDs may be float32: _add_block, point_normal_equations), and the
+lumitexel Gram entries are float64 products, so the cost of a float32 fit is still
+resolved at the noise-free optimum. Kernels release the GIL;
 :func:`parallel_points` splits the points over threads. The formulas are those of
 ``model.evaluate`` line for line (its docstring derives them); tests hold the two equal.
 numba needs no C compiler at run time (it ships LLVM), unlike torch.compile.
