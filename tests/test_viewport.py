@@ -203,6 +203,30 @@ def test_a_frame_drawn_in_bands_is_the_whole_frame(gl, maps, surface):
         gl.set_surface("flat", None)
 
 
+def test_the_shader_warm_up_leaves_the_renderer_as_it_found_it(gl, maps):
+    """The splash draws every kind of frame once (widgets.relight_view.warm_up); the user's frames
+    after it are the same pixels as without it, in the surface and lighting they had."""
+    from pipeline.maps.envmap import EnvironmentLights
+    from widgets.gl_renderer import OrbitCamera
+    from widgets.relight_view import warm_up
+
+    camera = OrbitCamera()
+    gl.set_maps(maps)
+    gl.set_light(PointLight((20.0, -30.0, 150.0)))
+    gl.set_surface("cloth", 12.0)
+    try:
+        before = gl.render_view_image((96, 64), camera, 0.5)
+        warm_up(gl)
+        assert (gl.surface, gl.tile_mm, gl.environment) == ("cloth", 12.0, None)
+        gl.set_maps(maps)  # as the viewport does when the shared renderer holds other maps
+        np.testing.assert_array_equal(gl.render_view_image((96, 64), camera, 0.5), before)
+        gl.set_environment(EnvironmentLights(np.array([[0.0, 0.0, 1.0]]), np.array([[5.0, 5.0, 5.0]])))
+        assert not np.array_equal(gl.render_view_image((96, 64), camera, 0.5), before)  # can fail
+    finally:
+        gl.set_environment(None)
+        gl.set_surface("flat", None)
+
+
 def test_bands_follow_the_last_frames_cost():
     from widgets.banded_render import BAND_BUDGET_S, MAX_BANDS, MIN_BANDS, bands_for
 

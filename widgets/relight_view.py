@@ -312,6 +312,46 @@ def headless_renderer() -> RelightRenderer:
     return _HEADLESS[1]
 
 
+def _uniform_maps(h: int, w: int) -> SvbrdfMaps:
+    """An h x w grey, slightly glossy flat sample 20 mm wide (the warm-up's frames)."""
+    normal = np.zeros((h, w, 3), np.float32)
+    normal[..., 2] = 1.0
+    tangent = np.zeros((h, w, 3), np.float32)
+    tangent[..., 0] = 1.0
+    grey = np.full((h, w, 3), 0.3, np.float32)
+    rough = np.full((h, w), 0.2, np.float32)
+    return SvbrdfMaps(normal, tangent, rough, rough, grey, grey, (-10.0, -10.0, 10.0, 10.0))
+
+
+def warm_up(renderer: RelightRenderer) -> None:
+    """Draw each kind of frame the studio draws once, tiny, so the GL driver compiles its shader
+    variants now (behind the splash), not at the first frame the user asks for.
+
+    Software GL (Mesa's llvmpipe) compiles a variant per sampler and pipeline state at its first
+    draw, not at link time: the first flat, tiled (repeating textures) and banded (scissored)
+    frames each cost 200-450 ms of the GUI thread with an empty shader cache. Uniforms (lights,
+    the environment's lights, tone curve) need no new variant."""
+    from pipeline.maps.envmap import EnvironmentLights
+    from widgets.banded_render import BandedFrame
+
+    environment = EnvironmentLights(np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 1.0, 1.0]]))
+    camera = OrbitCamera.from_position((0.0, -200.0, 200.0))
+    before = (renderer.surface, renderer.tile_mm)
+    renderer.set_environment(environment)
+    # llvmpipe keys its samplers on whether width and height are powers of two: maps come in all
+    for shape in ((4, 4), (6, 6), (4, 6), (6, 4)):
+        renderer.set_maps(_uniform_maps(*shape))
+        for surface in ("flat", "sphere"):  # clamped and repeating textures
+            renderer.set_surface(surface)
+            for tone in ("filmic", "linear"):
+                BandedFrame(renderer, (8, 8), camera, 0.0, tone, bands=2).run()
+                renderer.render_view_image((8, 8), camera, tone=tone)
+        renderer.render_texel_space((0.0, 0.0, 300.0), 0.0, "filmic")
+        renderer.render_texel_space((0.0, 0.0, 300.0))
+    renderer.set_environment(None)
+    renderer.set_surface(*before)
+
+
 class RelightImageView(_RelightControls, QWidget):
     """The same viewport without Qt's GL: each frame is rendered by ``RelightRenderer`` in a
     standalone (EGL) context into an image and painted, so Qt's offscreen platform shows it too.

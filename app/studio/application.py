@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import sys
 
 from PySide6.QtGui import QIcon
@@ -13,6 +14,8 @@ from pipeline.resources import resource_path
 # into Qt, so while workers run Python code each event waits up to that long, several times.
 # 1 ms keeps the GUI responsive at a small cost to the workers' throughput (docs/studio.md).
 GIL_SWITCH_INTERVAL_S = 0.001
+
+log = logging.getLogger(__name__)
 
 
 def qt_app() -> QApplication:
@@ -47,14 +50,16 @@ def preload_with_splash(app: QApplication) -> None:
         app.processEvents()
 
     preload(say)
-    if app.platformName() == "offscreen":  # the viewport will draw through EGL: open it now
-        say("opening the headless OpenGL context…")
-        try:
-            from widgets.relight_view import headless_renderer
+    # The viewport draws through the headless context on Qt's offscreen platform and wherever GL
+    # renders on the CPU: open it now and let the driver compile its shaders behind the splash.
+    say("opening the OpenGL context…")
+    try:
+        from widgets.relight_view import headless_renderer, software_gl, warm_up
 
-            headless_renderer()
-        except Exception:  # no EGL: the viewport says so when it is shown
-            pass
+        if app.platformName() == "offscreen" or software_gl():
+            warm_up(headless_renderer())
+    except Exception as error:  # no EGL: the viewport says so when it is shown
+        log.info("no OpenGL context opened behind the splash: %s", error)
     # The preloaded libraries leave ~330,000 objects for the collector; a full collection of them
     # took 76-372 ms (on whichever thread allocated: the GUI thread too) during the preload.
     # Collected once here, behind the splash, then frozen: later full collections skip them.
