@@ -114,8 +114,13 @@ def test_colour_calibration_with_the_chart_at_a_random_pose_on_the_virtual_rig(t
 
 
 def test_the_studio_colour_step_photographs_a_passport_at_a_random_pose_and_shows_24_patches(
-        tmp_path, mini_rig, device):
+        tmp_path, mini_rig, device, monkeypatch):
     from app.studio.calibration_jobs import target_session_job
+
+    # the step draws its pose from an unseeded generator; seeded here to 46°, (0, 0.8) mm, a pose
+    # that left a 3.7 % residual with the chart at 256 texels (calibration_jobs.CHART_TEXELS)
+    unseeded = np.random.default_rng
+    monkeypatch.setattr(np.random, "default_rng", lambda seed=None: unseeded(11 if seed is None else seed))
     from app.studio.panels.calibrate_panel import CalibratePanel
     from app.studio.workers import CancelToken
 
@@ -130,9 +135,9 @@ def test_the_studio_colour_step_photographs_a_passport_at_a_random_pose_and_show
         except StopIteration as done:
             cal = done.value
             break
-    assert cal.color_info["residual_rel_rms"] < 0.01
     sample = json_sample(tmp_path / "target-color")
-    assert sample.startswith("colorchecker-passport@")  # placed at a pose of its own
+    assert cal.color_info["residual_rel_rms"] < 0.01, sample
+    assert sample == "colorchecker-passport@46,-0.0,0.8"  # placed at a pose of its own
     html = CalibratePanel._colour_swatches(cal.color_matrix, cal.color_info)
     assert html.count("background-color") == 3 * 24 and "corrected" in html
 

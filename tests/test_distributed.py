@@ -1,8 +1,10 @@
 """Reconstruction on Dask: a 2-worker LocalCluster on the loopback interface (shared by the
 module), a TLS cluster on loopback with certificates made here, and batches.
 
-Tolerance: none. A chunk's fit is a function of its own inputs only, so the distributed maps
-must equal the single-process ones bit for bit (the workers run 1 torch thread like the tests)."""
+Tolerance: the last float32 bits. A chunk's fit is a function of its own inputs (the workers run
+1 torch thread like the tests), but the fused kernels' vectorised loops round a little
+differently from their scalar fallback, and which one runs depends on where the arrays lie in
+memory (docs/distributed.md): the same chunk fitted twice in one process can differ by ~1e-7."""
 
 from __future__ import annotations
 
@@ -20,6 +22,10 @@ from test_reconstruct import RESOLUTION, _capture, _uniform_sample
 from pipeline.errors import CancelledError, ClusterError
 
 MAP_FIELDS = ("normal", "tangent", "alpha_x", "alpha_y", "rho_d", "rho_s", "residual", "flags", "mask")
+EXACT_FIELDS = ("flags", "mask")
+# seen: 1.5e-7 relative (one float32 ulp in alpha_x of 2 of 36 texels); a texel whose fit
+# ended in another local minimum would be far outside this
+RTOL, ATOL = 1e-5, 1e-6
 CHUNK = 12  # the chunking of plain_maps: 3 chunks of the 36-pixel session
 
 
@@ -28,8 +34,11 @@ def assert_same_maps(a: Path, b: Path) -> None:
 
     ma, mb = load_maps(a), load_maps(b)
     for name in MAP_FIELDS:
-        np.testing.assert_array_equal(np.asarray(getattr(ma, name)), np.asarray(getattr(mb, name)),
-                                      err_msg=name)
+        va, vb = np.asarray(getattr(ma, name)), np.asarray(getattr(mb, name))
+        if name in EXACT_FIELDS:
+            np.testing.assert_array_equal(va, vb, err_msg=name)
+        else:
+            np.testing.assert_allclose(va, vb, rtol=RTOL, atol=ATOL, err_msg=name)
 
 
 @pytest.fixture(scope="module")

@@ -107,6 +107,13 @@ def target_session_job(token, step: str, rig, client, virtual, patterns, cal_pat
     return cal
 
 
+# The chart's texels across the 120 mm sample. At 256 (the samples' default) 2 of 6 poses gave a
+# 3.2-3.7 % colour residual on mini at binning 2 (poses 46,-0.0,0.8 and the one of seed 5);
+# 192, 224, 240, 288, 320 and 480 gave 0.14-0.22 % at the same poses. The cause is not found
+# (session 9); 240 is what tests/test_calib_colorchecker.py validates at random poses.
+CHART_TEXELS = 240
+
+
 def _capture_target(token, step, rig, client, virtual, patterns, folder: Path, binning: int):
     """Photograph the target on the virtual rig: patterns for colour/albedo, OLAT for LEDs."""
     import shutil
@@ -123,7 +130,7 @@ def _capture_target(token, step, rig, client, virtual, patterns, folder: Path, b
 
         angle, dx, dy = np.random.default_rng().uniform((0, -4, -4), (360, 4, 4))
         name = f"{name}@{angle:.0f},{dx:.1f},{dy:.1f}"
-    target = load_sample(name)
+    target = load_sample(name, CHART_TEXELS if step == "color" else 256)
     camera = camera_cls(rig, target, virtual.controller.led_state, seed=0, binning=binning)
     if (folder / "manifest.json").exists():
         shutil.rmtree(folder)  # a fresh photograph of the target each time it is calibrated
