@@ -23,7 +23,6 @@ from PySide6.QtWidgets import (
     QMenu,
     QPushButton,
     QSplitter,
-    QStackedWidget,
     QVBoxLayout,
     QWidget,
 )
@@ -37,6 +36,7 @@ from app.studio.session_state import STEPS, Step, StudioState
 from app.studio.settings import Settings
 from app.studio.workers import WorkerPool
 from app.studio.wrapping import breakable_html
+from widgets.page_stack import PageStack
 from widgets.step_list import StepList
 
 log = logging.getLogger("lumistage.studio")
@@ -194,7 +194,7 @@ class MainWindow(QMainWindow):
 
         # steps and panels
         self.step_list = StepList([s.value for s in STEPS])
-        self.stack = QStackedWidget()
+        self.stack = PageStack()
         self.panels = build_panels(self.ctx)
         for i, step in enumerate(STEPS):
             panel = self.panels[step]
