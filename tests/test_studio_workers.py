@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 
@@ -250,3 +251,29 @@ def test_gui_thread_never_stalls_during_a_long_worker(qtbot, pool):
         if load > 2.0:  # other processes, not this one, kept the GUI thread off the CPU
             pytest.skip(f"stall {max(gaps)} ms measured on an overloaded machine (load {load:.1f} per core)")
     assert max(gaps) < 100, f"the GUI thread stalled {max(gaps)} ms"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness is Linux's")
+def test_workers_run_below_the_gui_thread_s_priority_and_their_threads_inherit_it(qtbot, pool):
+    import os
+
+    from app.studio.workers import WORKER_NICE
+
+    def niceness() -> int:
+        return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    def job(_token):
+        seen = {}
+        helper = threading.Thread(target=lambda: seen.setdefault("helper", niceness()))
+        helper.start()
+        helper.join()
+        return niceness(), seen["helper"]
+
+    w = Worker(job, name="nice")
+    got = []
+    w.signals.returned.connect(got.append)
+    with qtbot.waitSignal(w.signals.finished, timeout=10_000):
+        pool.start(w)
+    gui = niceness()
+    assert got == [(min(19, gui + WORKER_NICE), min(19, gui + WORKER_NICE))]
+    assert niceness() == gui  # the GUI thread keeps its own

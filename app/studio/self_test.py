@@ -41,6 +41,30 @@ def step_names(model: str = "mini-16") -> tuple[str, ...]:
 STEP_NAMES = step_names()
 
 
+# a stall at least this long also records where the other Python threads were (worst_threads)
+STALL_REPORT_MS = 50
+_IDLE_FILES = ("threading.py", "queue.py", "selectors.py", "thread.py")
+
+
+def busy_threads_now() -> str:
+    """The innermost frame of each other Python thread that is not waiting (threading, queue,
+    selectors): right after a long stall, close to what competed with the GUI thread."""
+    import threading
+    import traceback
+
+    names = {t.ident: t.name for t in threading.enumerate()}
+    me = threading.get_ident()
+    found = []
+    for ident, frame in sys._current_frames().items():
+        if ident == me:
+            continue
+        top = traceback.extract_stack(frame)[-1]
+        if Path(top.filename).name in _IDLE_FILES:
+            continue
+        found.append(f"{names.get(ident, ident)} in {Path(top.filename).name}:{top.lineno} {top.name}")
+    return "; ".join(found) or "none busy"
+
+
 class Heartbeat:
     """A 10 ms timer on the GUI thread; the longest gap between ticks is the longest stall.
 
@@ -63,6 +87,7 @@ class Heartbeat:
         self.interval = interval_ms
         self.activity = "starting"
         self.worst_where = ""
+        self.worst_threads = ""
 
     def start(self) -> None:
         self.clock.start()
@@ -71,6 +96,7 @@ class Heartbeat:
         self.worst_ms = 0
         self.worst_busy_ms = 0
         self.worst_where = ""
+        self.worst_threads = ""
         self.timer.start()
 
     def _tick(self) -> None:
@@ -79,6 +105,7 @@ class Heartbeat:
         stall = now - self.last - self.interval
         if stall > self.worst_ms:
             self.worst_ms, self.worst_where = stall, self.activity
+            self.worst_threads = busy_threads_now() if stall >= STALL_REPORT_MS else ""
         self.worst_busy_ms = max(self.worst_busy_ms, round((cpu - self.last_cpu) * 1000))
         self.last, self.last_cpu = now, cpu
 
@@ -214,7 +241,8 @@ class ClickThrough:
         pump(200)  # the panel switch and the last screenshot are not part of this step
         errors_before = len(self.w.sink.history)
         t0 = time.monotonic()
-        stall0, busy0, where0 = self.heart.worst_ms, self.heart.worst_busy_ms, self.heart.worst_where
+        stall0, busy0 = self.heart.worst_ms, self.heart.worst_busy_ms
+        where0, threads0 = self.heart.worst_where, self.heart.worst_threads
         self.heart.worst_ms = self.heart.worst_busy_ms = 0
         self.heart.activity = name
         try:
@@ -238,7 +266,7 @@ class ClickThrough:
             why = f"did not finish within {timeout_s:.0f} s ({state.value}: {note})"
         stall, busy = self.heart.worst_ms, self.heart.worst_busy_ms
         if stall0 > stall:
-            self.heart.worst_ms, self.heart.worst_where = stall0, where0
+            self.heart.worst_ms, self.heart.worst_where, self.heart.worst_threads = stall0, where0, threads0
         self.heart.worst_busy_ms = max(busy0, busy)
         took = (f"[{time.monotonic() - t0:.1f} s; GUI thread: longest stall {stall} ms, "
                 f"longest busy {busy} ms]")
@@ -350,6 +378,8 @@ def run_self_test(out_dir: str, binning: int | None = None, all_renders: bool = 
     print(f"GUI thread (heartbeat every {heart.interval} ms): longest stall {worst} ms "
           f"({heart.worst_where}), longest busy stretch {worst_busy} ms of its own CPU; "
           f"machine load {load:.1f} on {os.cpu_count()} cores")
+    if heart.worst_threads:
+        print(f"  right after it, the other threads: {heart.worst_threads}")
     missing = [name for name, ok, _ in ct.results if not ok]
     expected = set(step_names(model))
     skipped = sorted(expected - {name for name, _, _ in ct.results})

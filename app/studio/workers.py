@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import inspect
 import logging
+import os
+import sys
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -26,6 +28,26 @@ from PySide6.QtCore import QObject, QRunnable, QThreadPool, Signal
 from pipeline.errors import CancelledError
 
 log = logging.getLogger("lumistage.studio.workers")
+
+# Linux schedules each thread by its own niceness: pool threads at +5 leave a core to the GUI
+# thread (nice 0) whenever both want one (the self-test's stalls with little GUI-thread CPU were
+# the GUI thread runnable with both cores busy, docs/studio.md). Threads a job starts (the
+# fitter's pool, torch's OpenMP team of that thread) inherit it.
+WORKER_NICE = 5
+_this_thread = threading.local()
+
+
+def lower_this_threads_priority(step: int = WORKER_NICE) -> None:
+    """Raise the calling thread's niceness by ``step``, once per thread (Linux only: elsewhere
+    the process's priority is shared by its threads, and it is left alone)."""
+    if getattr(_this_thread, "lowered", False) or not sys.platform.startswith("linux"):
+        return
+    _this_thread.lowered = True
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + step)
+    except OSError as exc:  # e.g. a sandbox without the right: the job still runs
+        log.debug("worker thread priority unchanged: %s", exc)
 
 
 class CancelToken:
@@ -103,6 +125,7 @@ class Worker(QRunnable):
         self.token.resume()
 
     def run(self) -> None:  # runs on the pool thread
+        lower_this_threads_priority()
         sig = self.signals
         sig.started.emit()
         try:
