@@ -102,3 +102,24 @@ def test_noise_sweep_refuses_a_folder_that_is_not_a_finished_demo(tmp_path) -> N
 
     with pytest.raises(LumistageError, match="not a finished demo folder"):
         sweep([tmp_path], [0.01], tmp_path / "out")
+
+
+def test_restarts_find_the_lobe_a_bad_start_misses_and_never_end_worse(mini_rig, problem) -> None:
+    """A decoded fit with an anisotropic lobe across the true one (turned by 90°): LM from it
+    alone stays in the wrong valley for some points; the grid restarts
+    (pipeline.fit.refine.RESTART_ALPHAS) reach the truth's residual, and a point keeps whichever
+    refinement ended lower (seen: 4 of the 8 stuck points restarted to 1e-7)."""
+    _, meas, pos, patterns, start = problem
+    bad = start.take(np.arange(len(start)))
+    bad.tangent = np.cross(bad.normal, bad.tangent).astype(np.float32)  # the lobe turned by 90°
+    bad.alpha_x = np.full_like(bad.alpha_x, 0.3)
+    bad.alpha_y = np.full_like(bad.alpha_y, 0.01)
+    plain = refine_with_measurements(mini_rig, bad, meas, patterns, pos, noise=0.0, restarts=False)
+    again = refine_with_measurements(mini_rig, bad, meas, patterns, pos, noise=0.0)
+    r_plain = _measurement_residual(mini_rig, plain, meas, patterns, pos)
+    r_again = _measurement_residual(mini_rig, again, meas, patterns, pos)
+    assert np.all(r_again <= r_plain * 1.001 + 1e-6)
+    stuck = r_plain > 0.01
+    assert stuck.sum() >= 3, "the bad start must leave some points in the wrong valley"
+    solved = r_again[stuck] < 1e-4
+    assert solved.sum() >= max(3, stuck.sum() // 2), (r_plain[stuck], r_again[stuck])

@@ -16,16 +16,17 @@ its start, and it stops at the measurements' noise level. This goes beyond Kang 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
 import torch
 
-from pipeline.fit.engines import select_engine
+from pipeline.fit.engines import FitEngine, select_engine
 from pipeline.fit.fitter import FitResult, canonical, check_positions
 from pipeline.fit.flags import FitFlags
-from pipeline.fit.lm import LmSettings, initial_state, levenberg_marquardt
+from pipeline.fit.lm import LmSettings, LmState, initial_state, levenberg_marquardt
 from pipeline.fit.model import PointGeometry, point_geometry
 from pipeline.fit.start import frame_from
 from pipeline.physics.lumitexel import RigTensors
@@ -36,6 +37,14 @@ from pipeline.physics.rig import Rig
 # 1 % is the virtual camera's relative shot noise at full scale; docs/reconstruction.md
 # has the sweep behind it.
 DEFAULT_NOISE = 0.01
+# Restarts of the points the refinement leaves above the noise level: the best of a grid of
+# roughness pairs (αx along the tangent) and tangent directions about the refined normal, by
+# their cost against the measurements, refined in turn; the lower final cost is kept. The
+# decoded fit can leave a point in a valley of the wrong lobe width or direction, which the
+# # measurements alone tell apart (docs/reconstruction.md, "Restarts").
+RESTART_ALPHAS = ((0.03, 0.03), (0.08, 0.03), (0.08, 0.08), (0.2, 0.03), (0.2, 0.08), (0.2, 0.2))
+RESTART_TANGENT_DEG = (0.0, 45.0, 90.0, 135.0)
+RESTART_MIN_COS_VIEW = 0.1  # a restart's view at most 84° from its normal (or the first fit's)
 _SKIP = int(FitFlags.DARK | FitFlags.FEW_SAMPLES | FitFlags.INVALID_INPUT)
 
 
@@ -51,6 +60,7 @@ def refine_with_measurements(
     cancel: Callable[[], bool] | None = None,
     weights: np.ndarray | None = None,
     geometry: PointGeometry | None = None,
+    restarts: bool = True,
 ) -> FitResult:
     """``fit`` (N points) refined against ``measurements`` (N, 3, k) = patterns (k, c) @ lumitexel.
 
@@ -62,7 +72,9 @@ def refine_with_measurements(
     grey residual is at or below it (docs/reconstruction.md). Points flagged DARK,
     FEW_SAMPLES or INVALID_INPUT keep their fit. ``residual`` of the result is the relative
     RGB residual of the measurements. ``geometry``: ``point_geometry`` of ``positions``
-    (float32, on ``device``) when the caller has it already.
+    (float32, on ``device``) when the caller has it already. ``restarts``: points left above
+    the noise level are refined again from a grid of starts (RESTART_ALPHAS x
+    RESTART_TANGENT_DEG) and keep the better of the two.
     """
     if not 0.0 <= noise < 1.0:
         raise ValueError(f"noise must be in [0, 1), got {noise}")
@@ -82,7 +94,7 @@ def refine_with_measurements(
     if idx.size == 0:
         return out
     if weights is None:
-        _refine_group(rig, fit, out, idx, b, proj, pos, device, settings, cancel, geometry)
+        _refine_group(rig, fit, out, idx, b, proj, pos, device, settings, cancel, geometry, restarts)
         return out
     w = np.asarray(weights, np.float32)
     if w.shape != (len(fit), proj.shape[0]):
@@ -96,13 +108,14 @@ def refine_with_measurements(
         wk = torch.as_tensor(row[keep], dtype=dt, device=device)
         sel = torch.as_tensor(keep, device=device)
         _refine_group(rig, fit, out, members, b[:, :, sel] * wk, proj[sel] * wk[:, None], pos, device,
-                      settings, cancel, geometry)
+                      settings, cancel, geometry, restarts)
     return out
 
 
 def _refine_group(rig: Rig, fit: FitResult, out: FitResult, idx: np.ndarray, b: torch.Tensor,
                   proj: torch.Tensor, pos: torch.Tensor, device: str, settings: LmSettings,
-                  cancel: Callable[[], bool] | None, geometry: PointGeometry | None = None) -> None:
+                  cancel: Callable[[], bool] | None, geometry: PointGeometry | None = None,
+                  restarts: bool = True) -> None:
     """Refine the points ``idx`` of ``fit`` against measurements ``b`` through ``proj``, into ``out``."""
     sel = torch.as_tensor(idx, device=device)
     dt = b.dtype
@@ -122,6 +135,8 @@ def _refine_group(rig: Rig, fit: FitResult, out: FitResult, idx: np.ndarray, b: 
         engine = select_engine(device)
         state = initial_state(geo, grey, frame, ax, ay, proj, engine=engine)
         state = levenberg_marquardt(geo, grey, state, settings, cancel, proj, engine=engine)
+        if restarts:
+            state = _restart_above_noise(geo, grey, state, proj, settings, cancel, engine)
         ax, ay = torch.exp(state.log_ax), torch.exp(state.log_ay)
         colour = engine.colour_fit(geo, rgb, state.frame, ax, ay, proj)
         rho_d, rho_s, residual = colour.rho_d, colour.rho_s, colour.residual
@@ -134,3 +149,49 @@ def _refine_group(rig: Rig, fit: FitResult, out: FitResult, idx: np.ndarray, b: 
     out.rho_s[idx] = rho_s.cpu().numpy()
     out.residual[idx] = residual.cpu().numpy()
     out.iterations[idx] += state.iterations.cpu().numpy().astype(np.int32)
+
+
+def _restart_above_noise(geo: PointGeometry, grey: torch.Tensor, state: LmState, proj: torch.Tensor,
+                         settings: LmSettings, cancel: Callable[[], bool] | None, engine: FitEngine
+                         ) -> LmState:
+    """``state`` with each point above the noise level replaced by its refinement from the
+    best grid start (RESTART_ALPHAS x RESTART_TANGENT_DEG about its normal) where that ends
+    at a lower cost."""
+    scale = torch.clamp(torch.sum(grey * grey, dim=-1), min=1e-30)
+    above = torch.sqrt(state.cost / scale) > settings.good_enough
+    todo = torch.nonzero(above).flatten()
+    if todo.numel() == 0 or not RESTART_ALPHAS or not RESTART_TANGENT_DEG:  # an empty grid: none
+        return state
+    sub_geo, y, frame = geo.select(todo), grey[todo], state.frame[todo]
+    t, b, n = frame.unbind(1)
+    best: LmState | None = None
+    for degrees in RESTART_TANGENT_DEG:
+        angle = math.radians(degrees)
+        turned = frame_from(n, math.cos(angle) * t + math.sin(angle) * b)
+        for ax, ay in RESTART_ALPHAS:
+            alpha_x = torch.full((len(todo),), ax, dtype=y.dtype, device=y.device)
+            alpha_y = torch.full_like(alpha_x, ay)
+            start = initial_state(sub_geo, y, turned, alpha_x, alpha_y, proj, engine=engine)
+            if best is None:
+                best = start
+                continue
+            lower = start.cost < best.cost
+            for name in _STATE_FIELDS:
+                getattr(best, name)[lower] = getattr(start, name)[lower]
+    assert best is not None
+    again = levenberg_marquardt(sub_geo, y, best, settings, cancel, proj, engine=engine)
+    # the model's 1 / cos θo lets a normal at right angles to the view fit anything with a tiny
+    # ρs (the grid reached such points; in float32 the view then falls below the surface and
+    # the colour fit is 0): a restart must see the view at least as squarely as the first fit
+    view = sub_geo.wo.to(again.frame.dtype)
+    cos_again = torch.sum(again.frame[:, 2] * view, dim=-1)
+    cos_first = torch.sum(frame[:, 2] * view, dim=-1)
+    better = (again.cost < state.cost[todo]) & (cos_again >= torch.clamp(cos_first, max=RESTART_MIN_COS_VIEW))
+    keep = todo[better]
+    for name in _STATE_FIELDS:
+        getattr(state, name)[keep] = getattr(again, name)[better]
+    state.iterations[todo] += again.iterations
+    return state
+
+
+_STATE_FIELDS = ("frame", "log_ax", "log_ay", "rho_d", "rho_s", "cost", "converged")
