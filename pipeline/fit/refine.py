@@ -37,13 +37,18 @@ from pipeline.physics.rig import Rig
 # 1 % is the virtual camera's relative shot noise at full scale; docs/reconstruction.md
 # has the sweep behind it.
 DEFAULT_NOISE = 0.01
-# Restarts of the points the refinement leaves above the noise level: the best of a grid of
+# Restarts of the points the refinement leaves well above the noise level: the best of a grid of
 # roughness pairs (αx along the tangent) and tangent directions about the refined normal, by
 # their cost against the measurements, refined in turn; the lower final cost is kept. The
 # decoded fit can leave a point in a valley of the wrong lobe width or direction, which the
 # # measurements alone tell apart (docs/reconstruction.md, "Restarts").
 RESTART_ALPHAS = ((0.03, 0.03), (0.08, 0.03), (0.08, 0.08), (0.2, 0.03), (0.2, 0.08), (0.2, 0.2))
 RESTART_TANGENT_DEG = (0.0, 45.0, 90.0, 135.0)
+# Only points the refinement left clearly above the noise level are restarted: on the kang2018
+# demo's sessions the points at 1-2x the noise took restarts that lowered their residual by
+# 0.01-2 % (noise-level choices between lobes the photographs do not tell apart: leather lost
+# 0.55 dB), while the misfits a restart repairs sat at ~10 % and fell by 80-90 %.
+RESTART_ABOVE_NOISE = 2.0
 RESTART_MIN_COS_VIEW = 0.1  # a restart's view at most 84° from its normal (or the first fit's)
 _SKIP = int(FitFlags.DARK | FitFlags.FEW_SAMPLES | FitFlags.INVALID_INPUT)
 
@@ -73,7 +78,7 @@ def refine_with_measurements(
     FEW_SAMPLES or INVALID_INPUT keep their fit. ``residual`` of the result is the relative
     RGB residual of the measurements. ``geometry``: ``point_geometry`` of ``positions``
     (float32, on ``device``) when the caller has it already. ``restarts``: points left above
-    the noise level are refined again from a grid of starts (RESTART_ALPHAS x
+    twice the noise level are refined again from a grid of starts (RESTART_ALPHAS x
     RESTART_TANGENT_DEG) and keep the better of the two.
     """
     if not 0.0 <= noise < 1.0:
@@ -154,11 +159,11 @@ def _refine_group(rig: Rig, fit: FitResult, out: FitResult, idx: np.ndarray, b: 
 def _restart_above_noise(geo: PointGeometry, grey: torch.Tensor, state: LmState, proj: torch.Tensor,
                          settings: LmSettings, cancel: Callable[[], bool] | None, engine: FitEngine
                          ) -> LmState:
-    """``state`` with each point above the noise level replaced by its refinement from the
-    best grid start (RESTART_ALPHAS x RESTART_TANGENT_DEG about its normal) where that ends
-    at a lower cost."""
+    """``state`` with each point above RESTART_ABOVE_NOISE x the noise level replaced by its
+    refinement from the best grid start (RESTART_ALPHAS x RESTART_TANGENT_DEG about its
+    normal) where that ends at a lower cost."""
     scale = torch.clamp(torch.sum(grey * grey, dim=-1), min=1e-30)
-    above = torch.sqrt(state.cost / scale) > settings.good_enough
+    above = torch.sqrt(state.cost / scale) > settings.good_enough * RESTART_ABOVE_NOISE
     todo = torch.nonzero(above).flatten()
     if todo.numel() == 0 or not RESTART_ALPHAS or not RESTART_TANGENT_DEG:  # an empty grid: none
         return state
