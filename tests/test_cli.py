@@ -57,3 +57,41 @@ def test_studio_without_a_display_says_what_to_do(monkeypatch: pytest.MonkeyPatc
     assert main(["studio", "--no-connect"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no display" in err[0] and "xvfb-run" in err[0] and "--self-test" in err[0]
+
+
+def test_studio_on_a_stale_display_says_so_instead_of_qt_aborting(monkeypatch: pytest.MonkeyPatch,
+                                                                   capsys: pytest.CaptureFixture[str],
+                                                                   tmp_path) -> None:
+    """DISPLAY left behind by a closed ssh -X session or a stopped Xvfb: Qt's xcb platform aborts
+    the process ("could not connect to display"); the studio checks the server answers first."""
+    import socket
+    import sys
+
+    from app.studio import display
+
+    for name in ("DISPLAY", "WAYLAND_DISPLAY", "QT_QPA_PLATFORM"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.setattr(display, "X11_SOCKETS", tmp_path)
+    monkeypatch.setenv("DISPLAY", ":977")
+    assert main(["studio", "--no-connect"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no X server answers on DISPLAY=:977" in err[0] and "--self-test" in err[0]
+
+    # a local server's socket, and a TCP one (DISPLAY=host:N is port 6000 + N): both answer
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    server.bind(str(tmp_path / "X977"))
+    server.listen(1)
+    try:
+        assert display.display_problem() is None
+    finally:
+        server.close()
+    with socket.socket() as tcp:
+        tcp.bind(("127.0.0.1", 0))
+        port = tcp.getsockname()[1]
+        if port > 6000:  # a display number for it
+            tcp.listen(1)
+            monkeypatch.setenv("DISPLAY", f"127.0.0.1:{port - 6000}.0")
+            assert display.display_problem() is None
+    monkeypatch.setenv("DISPLAY", "not a display name")  # left for Qt to judge
+    assert display.display_problem() is None
