@@ -39,16 +39,23 @@ def _in_window(stack: QWidget, qtbot) -> tuple[QWidget, QVBoxLayout]:
     return outer, layout
 
 
-def test_the_stack_asks_only_its_current_page(qtbot):
-    stack = PageStack()
+def _short_and_tall(stack: QWidget, qtbot) -> tuple[QWidget, QVBoxLayout, CountingLabel, CountingLabel]:
+    """``stack`` with a short page (shown) and a tall one, in a window whose first layout pass
+    is done (it also takes every page's size hint, which is kept); the labels' counts at 0."""
     short, short_label = _page("short")
     tall, tall_label = _page(LONG)
     stack.addWidget(short)
     stack.addWidget(tall)
     stack.setCurrentIndex(0)
-    _outer, layout = _in_window(stack, qtbot)
-    layout.totalHeightForWidth(180)  # the first pass also takes every page's size hint (kept)
+    outer, layout = _in_window(stack, qtbot)
+    layout.totalHeightForWidth(180)
     short_label.asked = tall_label.asked = 0
+    return outer, layout, short_label, tall_label
+
+
+def test_the_stack_asks_only_its_current_page(qtbot):
+    stack = PageStack()
+    _outer, layout, short_label, tall_label = _short_and_tall(stack, qtbot)
     short_h = layout.totalHeightForWidth(200)
     for width in (210, 220, 230, 240):  # a window being resized
         layout.totalHeightForWidth(width)
@@ -60,15 +67,7 @@ def test_the_stack_asks_only_its_current_page(qtbot):
 
 def test_qt_s_own_stack_asks_every_page(qtbot):
     """The behaviour PageStack replaces (if Qt changes it, PageStack is no longer needed)."""
-    stack = QStackedWidget()
-    short, _ = _page("short")
-    tall, tall_label = _page(LONG)
-    stack.addWidget(short)
-    stack.addWidget(tall)
-    stack.setCurrentIndex(0)
-    _outer, layout = _in_window(stack, qtbot)
-    layout.totalHeightForWidth(180)
-    tall_label.asked = 0
+    _outer, layout, _short_label, tall_label = _short_and_tall(QStackedWidget(), qtbot)
     for width in (200, 210, 220, 230, 240):
         layout.totalHeightForWidth(width)
     assert tall_label.asked >= 5

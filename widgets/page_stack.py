@@ -43,17 +43,8 @@ class PageStack(QWidget):
     def addWidget(self, page: QWidget) -> int:
         return self._pages.addWidget(page)
 
-    def count(self) -> int:
-        return self._pages.count()
-
-    def widget(self, index: int) -> QWidget | None:
-        return self._pages.widget(index)
-
     def currentIndex(self) -> int:
         return self._pages.currentIndex()
 
     def setCurrentIndex(self, index: int) -> None:
         self._pages.setCurrentIndex(index)
-
-    def currentWidget(self) -> QWidget | None:
-        return self._pages.currentWidget()

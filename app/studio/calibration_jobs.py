@@ -130,7 +130,7 @@ def _capture_target(token, step, rig, client, virtual, patterns, folder: Path, b
 
         angle, dx, dy = np.random.default_rng().uniform((0, -4, -4), (360, 4, 4))
         name = f"{name}@{angle:.0f},{dx:.1f},{dy:.1f}"
-    target = load_sample(name, CHART_TEXELS if step == "color" else 256)
+    target = load_sample(name, CHART_TEXELS) if step == "color" else load_sample(name)
     camera = camera_cls(rig, target, virtual.controller.led_state, seed=0, binning=binning)
     if (folder / "manifest.json").exists():
         shutil.rmtree(folder)  # a fresh photograph of the target each time it is calibrated

@@ -28,7 +28,7 @@ from pipeline.fit.fitter import FitResult, canonical, check_positions
 from pipeline.fit.flags import FitFlags
 from pipeline.fit.lm import LmSettings, LmState, initial_state, levenberg_marquardt
 from pipeline.fit.model import PointGeometry, point_geometry
-from pipeline.fit.start import frame_from
+from pipeline.fit.start import frame_from, keep_lower_cost
 from pipeline.physics.lumitexel import RigTensors
 from pipeline.physics.rig import Rig
 
@@ -179,10 +179,8 @@ def _restart_above_noise(geo: PointGeometry, grey: torch.Tensor, state: LmState,
             start = initial_state(sub_geo, y, turned, alpha_x, alpha_y, proj, engine=engine)
             if best is None:
                 best = start
-                continue
-            lower = start.cost < best.cost
-            for name in _STATE_FIELDS:
-                getattr(best, name)[lower] = getattr(start, name)[lower]
+            else:
+                keep_lower_cost(best, start)
     assert best is not None
     again = levenberg_marquardt(sub_geo, y, best, settings, cancel, proj, engine=engine)
     # the model's 1 / cos θo lets a normal at right angles to the view fit anything with a tiny
@@ -199,4 +197,5 @@ def _restart_above_noise(geo: PointGeometry, grey: torch.Tensor, state: LmState,
     return state
 
 
-_STATE_FIELDS = ("frame", "log_ax", "log_ay", "rho_d", "rho_s", "cost", "converged")
+# what a restart replaces of a point's state (its iterations are added instead)
+_STATE_FIELDS = tuple(name for name in LmState.__dataclass_fields__ if name != "iterations")

@@ -69,10 +69,8 @@ def ranked_starts(geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
             s = initial_state(geo, y, frame, alpha, alpha, engine=engine)
             if best is None:
                 best = s
-                continue
-            better = s.cost < best.cost
-            for f in _FIELDS:
-                getattr(best, f)[better] = getattr(s, f)[better]
+            else:
+                keep_lower_cost(best, s)
         assert best is not None
         per_normal.append(best)
     costs = torch.stack([s.cost for s in per_normal])  # (K, N)
@@ -87,6 +85,13 @@ def ranked_starts(geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
                 getattr(out, f)[m] = getattr(s, f)[m]
         ranked.append(out)
     return ranked
+
+
+def keep_lower_cost(best: LmState, candidate: LmState) -> None:
+    """``best`` takes ``candidate``'s start wherever that costs less (in place, per point)."""
+    lower = candidate.cost < best.cost
+    for f in _FIELDS:
+        getattr(best, f)[lower] = getattr(candidate, f)[lower]
 
 
 def best_start(geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
