@@ -194,8 +194,14 @@ def test_shared_geometry_and_coarse_only_lm(gt_rig) -> None:
     geo = point_geometry(RigTensors.from_rig(gt_rig), torch.as_tensor(np.asarray(pos, np.float32)))
     own = fit_lumitexels(gt_rig, lum, pos)
     shared = fit_lumitexels(gt_rig, lum, pos, geometry=geo)
+    # to the last float32 bits: the fused kernels' vectorised and scalar loops round differently
+    # and which runs depends on where the arrays lie (docs/distributed.md); one in ~700 suite
+    # runs differed here
     for k, v in own.arrays().items():
-        assert np.array_equal(v, getattr(shared, k)), k
+        if np.issubdtype(v.dtype, np.floating):
+            np.testing.assert_allclose(v, getattr(shared, k), rtol=1e-5, atol=1e-6, err_msg=k)
+        else:
+            assert np.array_equal(v, getattr(shared, k)), k
     coarse = fit_lumitexels(gt_rig, lum, pos, geometry=geo, fine_lm=False)
     ang = np.degrees(np.arccos(np.clip(np.sum(coarse.normal * own.normal, -1), -1, 1)))
     assert np.median(ang) < 0.05 and np.median(np.abs(coarse.alpha_x / own.alpha_x - 1)) < 0.01
