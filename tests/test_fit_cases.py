@@ -195,8 +195,8 @@ def test_shared_geometry_and_coarse_only_lm(gt_rig) -> None:
     own = fit_lumitexels(gt_rig, lum, pos)
     shared = fit_lumitexels(gt_rig, lum, pos, geometry=geo)
     # to the last float32 bits: the fused kernels' vectorised and scalar loops round differently
-    # and which runs depends on where the arrays lie (docs/distributed.md); one in ~700 suite
-    # runs differed here
+    # and which runs depends on where the arrays lie (docs/distributed.md); this comparison
+    # failed once in session 9 as a bitwise one
     for k, v in own.arrays().items():
         if np.issubdtype(v.dtype, np.floating):
             np.testing.assert_allclose(v, getattr(shared, k), rtol=1e-5, atol=1e-6, err_msg=k)
