@@ -189,6 +189,37 @@ def test_compiled_lm_takes_the_torch_loops_steps(mini_rig, on_bounds: bool,
     assert torch.allclose(compiled.log_ax[same_path], batched.log_ax[same_path], atol=1e-5)
 
 
+@pytest.mark.parametrize("kernels_on", ["1", "0"])
+def test_rows_fit_the_subset_as_its_own_copy_would(mini_rig, kernels_on: str,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """``rows``: trial costs and LM of some points of a geometry (repeats allowed, as the
+    fitter's retries use them) equal those of the selected copy, on both engines."""
+    monkeypatch.setenv("LUMISTAGE_FIT_KERNELS", kernels_on)
+    data = synthetic_set(mini_rig, 60, seed=3, noise=0.01)
+    keep = np.nonzero(data.visible)[0][:40]
+    y = torch.as_tensor(data.lumitexels[keep], dtype=torch.float32)
+    geo = point_geometry(RigTensors.from_rig(mini_rig, dtype=torch.float32),
+                         torch.as_tensor(data.positions[keep], dtype=torch.float32))
+    rows = torch.tensor([5, 0, 17, 5, 39, 22])
+    settings = LmSettings()
+    start = ranked_starts(geo.select(rows), y[rows], settings)[0]
+    fields = LmState.__dataclass_fields__
+
+    def copy(s: LmState) -> LmState:
+        return LmState(*(getattr(s, f).clone() for f in fields))
+
+    ax, ay = start.log_ax.exp(), start.log_ay.exp()
+    by_rows = initial_state(geo, y, start.frame, ax, ay, rows=rows)
+    by_copy = initial_state(geo.select(rows), y[rows], start.frame, ax, ay)
+    for f in ("rho_d", "rho_s", "cost"):
+        assert torch.equal(getattr(by_rows, f), getattr(by_copy, f)), f
+    fitted_rows = levenberg_marquardt(geo, y, copy(start), settings, rows=rows)
+    fitted_copy = levenberg_marquardt(geo.select(rows), y[rows], copy(start), settings)
+    assert int(fitted_rows.iterations.sum()) > 0
+    for f in fields:
+        assert torch.equal(getattr(fitted_rows, f), getattr(fitted_copy, f)), f
+
+
 def test_warm_up_compiles_every_kernel_for_float32() -> None:
     from pipeline.fit import lm_kernel
     from pipeline.fit.warmup import warm_up

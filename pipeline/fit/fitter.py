@@ -248,10 +248,12 @@ def _fit_grey(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, settings: 
     return _retry_poor(engine, geo, y, state, cstarts[1:], settings, cancel, coarse, fine_lm, cgeo)
 
 
-def _on_all_leds(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, coarse_state: LmState) -> LmState:
-    """A coarse state's frame and roughness with albedos and cost on all LEDs."""
+def _on_all_leds(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, coarse_state: LmState,
+                 rows: torch.Tensor | None = None) -> LmState:
+    """A coarse state's frame and roughness with albedos and cost on all LEDs (of the points
+    ``rows`` of ``geo`` and ``y``, when given)."""
     return initial_state(geo, y, coarse_state.frame, torch.exp(coarse_state.log_ax),
-                         torch.exp(coarse_state.log_ay), engine=engine)
+                         torch.exp(coarse_state.log_ay), engine=engine, rows=rows)
 
 
 def first_start(rig: Rig, geo: PointGeometry, y: torch.Tensor, settings: LmSettings) -> LmState:
@@ -292,25 +294,24 @@ def _retry_poor(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, state: L
     retry = torch.nonzero(rel > threshold).squeeze(-1)
     if retry.numel() == 0 or not alternatives:
         return state
-    # all alternatives of all poor points in one batch: one LM run, not one per start
+    # all alternatives of all poor points in one batch: one LM run, not one per start; the
+    # subsets as rows of the chunk's geometry (copying it cost 11 % of a kang2018 fit)
     k, m = len(alternatives), retry.numel()
     rep = retry.repeat(k)
     alts = [alt.take(retry) for alt in alternatives]
     stacked = LmState(*(torch.cat([getattr(a, f) for a in alts]) for f in LmState.__dataclass_fields__))
     if coarse is None:
-        cand = levenberg_marquardt(geo.select(rep), y[rep], stacked, settings, cancel, engine=engine)
+        cand = levenberg_marquardt(geo, y, stacked, settings, cancel, engine=engine, rows=rep)
     else:
         # coarse LM for every alternative, then all LEDs only for each point's best of them
-        sub = geo.select(rep)
-        csub = sub.leds(coarse) if cgeo is None else cgeo.select(rep)
-        cs = levenberg_marquardt(csub, y[rep][:, coarse], stacked, settings, cancel,
-                                 engine=engine)
-        lifted = _on_all_leds(engine, sub, y[rep], cs)
+        cgeo = geo.leds(coarse) if cgeo is None else cgeo
+        cs = levenberg_marquardt(cgeo, y[:, coarse], stacked, settings, cancel, engine=engine, rows=rep)
+        lifted = _on_all_leds(engine, geo, y, cs, rows=rep)
         pick = torch.argmin(lifted.cost.view(k, m), dim=0) * m + torch.arange(m, device=y.device)
         best_alt = lifted.take(pick)
         best_alt.iterations = cs.iterations[pick]
         best_alt.converged = cs.converged[pick]
-        cand = (levenberg_marquardt(geo.select(retry), y[retry], best_alt, settings, cancel, engine=engine)
+        cand = (levenberg_marquardt(geo, y, best_alt, settings, cancel, engine=engine, rows=retry)
                 if fine_lm else best_alt)
         k = 1
     best = state.take(retry)

@@ -167,26 +167,26 @@ def _restart_above_noise(geo: PointGeometry, grey: torch.Tensor, state: LmState,
     todo = torch.nonzero(above).flatten()
     if todo.numel() == 0 or not RESTART_ALPHAS or not RESTART_TANGENT_DEG:  # an empty grid: none
         return state
-    sub_geo, y, frame = geo.select(todo), grey[todo], state.frame[todo]
+    frame = state.frame[todo]  # the points are rows todo of geo and grey (no geometry copied)
     t, b, n = frame.unbind(1)
     best: LmState | None = None
     for degrees in RESTART_TANGENT_DEG:
         angle = math.radians(degrees)
         turned = frame_from(n, math.cos(angle) * t + math.sin(angle) * b)
         for ax, ay in RESTART_ALPHAS:
-            alpha_x = torch.full((len(todo),), ax, dtype=y.dtype, device=y.device)
+            alpha_x = torch.full((len(todo),), ax, dtype=grey.dtype, device=grey.device)
             alpha_y = torch.full_like(alpha_x, ay)
-            start = initial_state(sub_geo, y, turned, alpha_x, alpha_y, proj, engine=engine)
+            start = initial_state(geo, grey, turned, alpha_x, alpha_y, proj, engine=engine, rows=todo)
             if best is None:
                 best = start
             else:
                 keep_lower_cost(best, start)
     assert best is not None
-    again = levenberg_marquardt(sub_geo, y, best, settings, cancel, proj, engine=engine)
+    again = levenberg_marquardt(geo, grey, best, settings, cancel, proj, engine=engine, rows=todo)
     # the model's 1 / cos θo lets a normal at right angles to the view fit anything with a tiny
     # ρs (the grid reached such points; in float32 the view then falls below the surface and
     # the colour fit is 0): a restart must see the view at least as squarely as the first fit
-    view = sub_geo.wo.to(again.frame.dtype)
+    view = geo.wo[todo].to(again.frame.dtype)
     cos_again = torch.sum(again.frame[:, 2] * view, dim=-1)
     cos_first = torch.sum(frame[:, 2] * view, dim=-1)
     better = (again.cost < state.cost[todo]) & (cos_again >= torch.clamp(cos_first, max=RESTART_MIN_COS_VIEW))

@@ -14,20 +14,25 @@ from pipeline.fit.state import LmSettings, LmState
 
 class FitEngine(Protocol):
     """Trial costs and LM for points ``geo`` with targets ``y`` (N, c), or with
-    ``projection`` (k, c) measurements ``y`` (N, k) = projection @ lumitexel."""
+    ``projection`` (k, c) measurements ``y`` (N, k) = projection @ lumitexel.
+
+    ``rows`` (M,): only those points of ``geo`` and ``y`` (the parameters and the results are
+    the M points'), so that a caller taking a subset copies no geometry (10,240 LEDs x ~36
+    bytes per point on kang2018)."""
 
     name: str
     chunk_elements: int  # points x LEDs the fitter hands over at once
 
     def trial_costs(self, geo: PointGeometry, y: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
-                    alpha_y: torch.Tensor, projection: torch.Tensor | None = None
-                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                    alpha_y: torch.Tensor, projection: torch.Tensor | None = None,
+                    rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """ρd, ρs (exact NNLS) and the squared residual of every point at these parameters."""
         ...
 
     def levenberg_marquardt(self, geo: PointGeometry, y: torch.Tensor, state: LmState,
                             settings: LmSettings, cancel: Callable[[], bool] | None,
-                            projection: torch.Tensor | None, exact: float) -> LmState:
+                            projection: torch.Tensor | None, exact: float,
+                            rows: torch.Tensor | None = None) -> LmState:
         """Refine ``state`` (same order); a point whose cost is <= exact ||y||² is done.
         Raises CancelledError when ``cancel()`` turns true."""
         ...

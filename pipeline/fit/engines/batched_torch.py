@@ -89,13 +89,18 @@ class BatchedTorchEngine:
         return ColourFit(rd, rs, res, spec, s_min)
 
     def trial_costs(self, geo: PointGeometry, y: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
-                    alpha_y: torch.Tensor, projection: torch.Tensor | None = None
-                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                    alpha_y: torch.Tensor, projection: torch.Tensor | None = None,
+                    rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if rows is not None:
+            geo, y = geo.select(rows), y[rows]
         return solve_albedo(project(evaluate(geo, frame, alpha_x, alpha_y), projection), y)
 
     def levenberg_marquardt(self, geo: PointGeometry, y: torch.Tensor, state: LmState,
                             settings: LmSettings, cancel: Callable[[], bool] | None,
-                            projection: torch.Tensor | None, exact: float) -> LmState:
+                            projection: torch.Tensor | None, exact: float,
+                            rows: torch.Tensor | None = None) -> LmState:
+        if rows is not None:  # this engine evaluates whole tensors: the subset as its own
+            geo, y = geo.select(rows), y[rows]
         n = len(geo)
         dev, dt = y.device, y.dtype
         lo, hi = math.log(settings.alpha_min), math.log(settings.alpha_max)

@@ -39,6 +39,13 @@ def projection_for_kernels(projection: torch.Tensor | None) -> np.ndarray:
     return projection.t().to(torch.float32).contiguous().numpy()
 
 
+def _row_indices(rows: torch.Tensor | None, n: int) -> np.ndarray:
+    """The kernels' point indices: ``rows`` (int64), or every one of the ``n`` points."""
+    if rows is None:
+        return np.arange(n, dtype=np.int64)
+    return rows.to(torch.int64).contiguous().numpy()
+
+
 class CompiledCpuEngine:
     """LM and trial costs through the fused numba kernels, on the CPU."""
 
@@ -79,12 +86,13 @@ class CompiledCpuEngine:
         return ColourFit(rd.to(dt), rs.to(dt), residual.to(dt), torch.sqrt(g[:, 2]).to(dt), lobe)
 
     def trial_costs(self, geo: PointGeometry, y: torch.Tensor, frame: torch.Tensor, alpha_x: torch.Tensor,
-                    alpha_y: torch.Tensor, projection: torch.Tensor | None = None
-                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        n, dt = len(geo), frame.dtype
+                    alpha_y: torch.Tensor, projection: torch.Tensor | None = None,
+                    rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        dt = frame.dtype
         arrays = geo.kernel_arrays()
         yn = y.contiguous().numpy()
-        rows = np.arange(n, dtype=np.int64)
+        rows = _row_indices(rows, len(geo))
+        n = rows.shape[0]
         out = np.empty((n, 6))
         pt = projection_for_kernels(projection)
         # parameters in float64 (as in the compiled LM): one compiled variant per geometry dtype
@@ -102,9 +110,11 @@ class CompiledCpuEngine:
 
     def levenberg_marquardt(self, geo: PointGeometry, y: torch.Tensor, state: LmState,
                             settings: LmSettings, cancel: Callable[[], bool] | None,
-                            projection: torch.Tensor | None, exact: float) -> LmState:
+                            projection: torch.Tensor | None, exact: float,
+                            rows: torch.Tensor | None = None) -> LmState:
         """lm_kernel.lm_points over blocks of points, the blocks split over threads."""
-        n = len(geo)
+        idx = _row_indices(rows, len(geo))
+        n = idx.shape[0]
         arrays = geo.kernel_arrays()
         yn = y.contiguous().numpy()
         pt = projection_for_kernels(projection)
@@ -121,7 +131,6 @@ class CompiledCpuEngine:
         counters = [state.iterations.unsqueeze(1).to(torch.float64),
                     state.converged.unsqueeze(1).to(torch.float64)]
         states = torch.cat([values, *counters], dim=1).contiguous().numpy().copy()
-        idx = np.arange(n, dtype=np.int64)
         threads = torch.get_num_threads()
         step = max(16, COMPILED_BLOCK_ELEMENTS // max(1, arrays[3].shape[1]))
         for start in range(0, n, step):
