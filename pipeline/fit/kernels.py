@@ -19,8 +19,8 @@ into W's k rows on the fly.
 
 Reductions over all LEDs are accumulated in float64 whatever the input precision (the
 sums over one block of LEDs may be float32: _add_block, point_normal_equations), and the
-lumitexel Gram entries are float64 products, so the cost of a float32 fit is still
-resolved at the noise-free optimum. Kernels release the GIL;
+lumitexel Gram entries are float64 products of the bases (evaluated in the geometry's
+precision), so the cost of a float32 fit is still resolved at the noise-free optimum. Kernels release the GIL;
 :func:`parallel_points` splits the points over threads. The formulas are those of
 ``model.evaluate`` line for line (its docstring derives them); tests hold the two equal.
 numba needs no C compiler at run time (it ships LLVM), unlike torch.compile.
@@ -28,11 +28,13 @@ numba needs no C compiler at run time (it ships LLVM), unlike torch.compile.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import math
 import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
@@ -41,13 +43,54 @@ try:  # the torch model is the fallback where numba is missing or fails to load
 except ImportError:  # pragma: no cover - numba is a dependency; this guards broken installs
     numba = None
 
+# every module whose compiled code goes into a cached kernel (a kernel includes the helpers
+# it calls from other modules)
+KERNEL_MODULES = ("kernels.py", "lm_kernel.py", "colour_kernel.py", "confidence_kernel.py")
+
+
+def kernel_sources_hash(folder: Path | None = None) -> str | None:
+    """sha256 (16 hex digits) of the kernel modules' sources, or None where they are not on
+    disk (a frozen app without sources)."""
+    folder = folder or Path(__file__).parent
+    digest = hashlib.sha256()
+    try:
+        for name in KERNEL_MODULES:
+            digest.update((folder / name).read_bytes())
+    except OSError:
+        return None
+    return digest.hexdigest()[:16]
+
+
+def kernel_cache_dir(base: str | Path | None = None) -> Path | None:
+    """The folder of numba's cache for these kernels: one per version of their sources.
+
+    numba re-checks only a cached function's own source file, so a kernel whose helper in
+    another module changed (lm_kernel's LM calls kernels' Gram) would load the old compiled
+    helper. Keyed by the hash of all kernel modules, a changed source gets a fresh folder.
+    ``base``: numba's own NUMBA_CACHE_DIR where the user set one, else the user's cache."""
+    key = kernel_sources_hash()
+    if key is None:
+        return None
+    if not base:
+        if os.name == "nt":
+            base = Path(os.environ.get("LOCALAPPDATA") or Path.home() / "AppData" / "Local") / "lumistage"
+        else:
+            base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "lumistage"
+    return Path(base) / f"numba-kernels-{key}"
+
+
+if numba is not None:  # before the kernels below are declared: their cache locations are fixed then
+    _cache = kernel_cache_dir(numba.config.CACHE_DIR)
+    if _cache is not None:
+        numba.config.CACHE_DIR = str(_cache)
+
 
 def njit(fn: Callable[..., object] | None = None, *, inline: bool = False) -> Callable[..., object]:
     """Compile ``fn`` with numba when it is first called (GIL released); as is without numba.
 
-    Compiled code is cached on disk (numba's cache, next to the source or in the user's
-    cache folder), so only the first fit on a machine pays the ~20 s of compiling; where
-    no cache location exists (a frozen app without sources) every process compiles.
+    Compiled code is cached on disk (in :func:`kernel_cache_dir`), so only the first fit on
+    a machine pays the ~20 s of compiling; where no cache location exists (a frozen app
+    without sources) every process compiles.
     """
     if fn is None:  # used as @njit(inline=True)
         return lambda f: njit(f, inline=inline)
@@ -258,11 +301,16 @@ def _add_block(part, total):  # pragma: no cover
 
 @njit
 def point_gram(i, wi, h, wo, led_factor, spec_factor, y, f, ax, ay, out):  # pragma: no cover
-    """out = (Md·Md, Md·Ms, Ms·Ms, Md·y, Ms·y, y·y) of point i at frame f (3, 3) (float64)."""
+    """out = (Md·Md, Md·Ms, Ms·Ms, Md·y, Ms·y, y·y) of point i at frame f (3, 3) (float64).
+
+    Md and Ms are evaluated in the geometry's precision (float32 for a reconstruction: twice
+    the lanes, 1.3-1.5x for this kernel), their products and sums in float64: the Gram
+    entries are then exact for those bases, so the cost formed from them has no cancellation
+    beyond the bases' own rounding (relative 6e-8 per LED)."""
     visible, point = _point_setup(i, wo, f, ax, ay)[:2]
     f9, ax2, ay2 = _frame9(f), ax * ax, ay * ay
     c = wi.shape[2]
-    md, ms = np.empty(LED_BLOCK), np.empty(LED_BLOCK)
+    md, ms = np.empty(LED_BLOCK, wi.dtype), np.empty(LED_BLOCK, wi.dtype)
     saa = sab = sbb = say = sby = syy = 0.0
     for j0 in range(0, c, LED_BLOCK):
         j1 = min(c, j0 + LED_BLOCK)
@@ -273,7 +321,7 @@ def point_gram(i, wi, h, wo, led_factor, spec_factor, y, f, ax, ay, out):  # pra
             continue
         _model_block(i, j0, j1, wi, h, led_factor, spec_factor, f9, ax2, ay2, point, md, ms)
         for k in range(j1 - j0):
-            a, b, yj = md[k], ms[k], np.float64(y[i, j0 + k])
+            a, b, yj = np.float64(md[k]), np.float64(ms[k]), np.float64(y[i, j0 + k])
             saa += a * a
             sab += a * b
             sbb += b * b

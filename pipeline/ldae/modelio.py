@@ -380,7 +380,9 @@ class LdaeModel:
         self.net.eval()
         p = self.patterns_quantized() if quantized else self.net.patterns
         code = b - p @ self.net.mean
-        return (self.net.decoder(code) + self.net.mean).clamp(min=0)
+        # in place: on kang2018 the output is 10,240 floats per row, and two more passes over
+        # it cost a quarter of the decoder's own time
+        return self.net.decoder(code).add_(self.net.mean).clamp_(min=0)
 
     def to(self, device: str | torch.device) -> LdaeModel:
         self.net.to(device)
