@@ -130,27 +130,32 @@ def test_fused_and_torch_fits_agree(gt_rig, monkeypatch: pytest.MonkeyPatch) -> 
     assert np.all(np.isfinite(fused.residual))
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("profiled", [False, True])
-def test_point_geometry_kernel_matches_torch(mini_rig, profiled: bool,
+def test_point_geometry_kernel_matches_torch(mini_rig, profiled: bool, dtype: torch.dtype,
                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """The kernel computes in the geometry's dtype: float64 to the last bits, float32 to its
+    rounding (a reconstruction's)."""
     rig = mini_rig
     if profiled:
         doc = json.loads(resource_path("rigs", "mini.json").read_text())
         for board in doc["boards"]:
             board["profile"] = {"type": "cosine_power", "exponent": 1.5}
         rig = rig_from_dict(doc)
-    rt = RigTensors.from_rig(rig, dtype=torch.float64)
+    rt = RigTensors.from_rig(rig, dtype=dtype)
     assert (rt.profile_table is not None) == profiled
     gen = torch.Generator().manual_seed(7)
-    pos = (torch.rand(30, 3, generator=gen, dtype=torch.float64) - 0.5) * 60
+    pos = ((torch.rand(30, 3, generator=gen, dtype=torch.float64) - 0.5) * 60).to(dtype)
     pos[:, 2] = 0
-    weight = (torch.rand(30, rig.num_leds, generator=gen) > 0.2).to(torch.float64)
+    weight = (torch.rand(30, rig.num_leds, generator=gen) > 0.2).to(dtype)
     fused = point_geometry(rt, pos, weight)
     monkeypatch.setenv("LUMISTAGE_FIT_KERNELS", "0")
     plain = point_geometry(rt, pos, weight)
+    rtol, atol = (1e-12, 1e-14) if dtype == torch.float64 else (2e-5, 1e-6)
     for name in ("wi", "h", "wo", "led_factor", "fresnel", "spec_factor"):
         a, b = getattr(fused, name), getattr(plain, name)
-        assert torch.allclose(a, b, rtol=1e-12, atol=1e-14 * float(b.abs().max())), name
+        assert a.dtype == dtype, name
+        assert torch.allclose(a, b, rtol=rtol, atol=atol * float(b.abs().max())), name
 
 
 @pytest.mark.parametrize("on_bounds", [False, True])

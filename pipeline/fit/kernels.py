@@ -462,44 +462,68 @@ def normal_equations_of(i, wi, h, wo, led_factor, spec_factor, y, pt, f, ax, ay,
 
 
 @njit
-def point_geometry_kernel(positions, led_pos, led_normal, power, table, camera, weight, f0,
-                    wi, h, wo, led_factor, fresnel, spec_factor):  # pragma: no cover
-    """model.point_geometry for points ``positions`` (n, 3); ``table`` (c, K) or (0, 0), ``weight``
-    (n, c) or (0, 0) for none. Writes wi, h (n, 3, c), wo (n, 3) and the three (n, c) factors."""
-    c = led_pos.shape[0]
+def point_geometry_kernel(positions, led_pos_t, led_normal_t, power, table, camera, weight, f0,
+                          wi, h, wo, led_factor, fresnel, spec_factor):  # pragma: no cover
+    """model.point_geometry for points ``positions`` (n, 3); LED positions and normals as rows
+    x, y, z (3, c); ``table`` (c, K) or (0, 0), ``weight`` (n, c) or (0, 0) for none. Writes wi, h
+    (n, 3, c), wo (n, 3) and the three (n, c) factors, computed in their dtype.
+
+    Each block of LEDs is computed into a small buffer (a vectorised loop), then written out
+    one output row at a time: storing the nine output streams in the same loop ran 2x
+    slower on this project's machines than the whole computation does."""
+    c = led_pos_t.shape[1]
     k_max = table.shape[1] - 1
+    dt = wi.dtype.type
+    one, zero, eps, f0_ = dt(1.0), dt(0.0), dt(_EPS), dt(f0)
+    buf = np.empty((9, LED_BLOCK), wi.dtype)
     for i in range(positions.shape[0]):
-        px, py, pz = positions[i, 0], positions[i, 1], positions[i, 2]
-        vx, vy, vz = camera[0] - px, camera[1] - py, camera[2] - pz
-        inv_v = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
+        px, py, pz = dt(positions[i, 0]), dt(positions[i, 1]), dt(positions[i, 2])
+        vx, vy, vz = dt(camera[0]) - px, dt(camera[1]) - py, dt(camera[2]) - pz
+        inv_v = one / np.sqrt(vx * vx + vy * vy + vz * vz)
         ox, oy, oz = vx * inv_v, vy * inv_v, vz * inv_v
         wo[i, 0], wo[i, 1], wo[i, 2] = ox, oy, oz
-        for j in range(c):
-            dx, dy, dz = led_pos[j, 0] - px, led_pos[j, 1] - py, led_pos[j, 2] - pz
-            r2 = dx * dx + dy * dy + dz * dz
-            inv_r = 1.0 / math.sqrt(r2)
-            lx, ly, lz = dx * inv_r, dy * inv_r, dz * inv_r
-            hx, hy, hz = lx + ox, ly + oy, lz + oz
-            inv_h = 1.0 / max(math.sqrt(hx * hx + hy * hy + hz * hz), _EPS)
-            hx, hy, hz = hx * inv_h, hy * inv_h, hz * inv_h
-            cos_l = -(lx * led_normal[j, 0] + ly * led_normal[j, 1] + lz * led_normal[j, 2])
-            factor = power[j] * max(cos_l, 0.0) / r2
-            if k_max >= 0:
-                x = min(max(cos_l, 0.0), 1.0) * k_max
-                i0 = min(int(x), k_max - 1)  # x >= 0: truncation is floor
-                w = x - i0
-                v0 = table[j, i0]
-                factor *= v0 + w * (table[j, i0 + 1] - v0)
+        for j0 in range(0, c, LED_BLOCK):
+            j1 = min(c, j0 + LED_BLOCK)
+            m = j1 - j0
+            for j in range(j0, j1):
+                dx, dy, dz = dt(led_pos_t[0, j]) - px, dt(led_pos_t[1, j]) - py, dt(led_pos_t[2, j]) - pz
+                r2 = dx * dx + dy * dy + dz * dz
+                inv_r = one / np.sqrt(r2)
+                lx, ly, lz = dx * inv_r, dy * inv_r, dz * inv_r
+                hx, hy, hz = lx + ox, ly + oy, lz + oz
+                inv_h = one / max(np.sqrt(hx * hx + hy * hy + hz * hz), eps)
+                hx, hy, hz = hx * inv_h, hy * inv_h, hz * inv_h
+                nx, ny, nz = dt(led_normal_t[0, j]), dt(led_normal_t[1, j]), dt(led_normal_t[2, j])
+                cos_l = -(lx * nx + ly * ny + lz * nz)
+                t = j - j0
+                buf[0, t], buf[1, t], buf[2, t] = lx, ly, lz
+                buf[3, t], buf[4, t], buf[5, t] = hx, hy, hz
+                buf[6, t] = dt(power[j]) * max(cos_l, zero) / r2
+                ch = min(max(lx * hx + ly * hy + lz * hz, zero), one)
+                q = one - ch
+                buf[7, t] = f0_ + (one - f0_) * (q * q) * (q * q) * q
+                buf[8, t] = cos_l  # for the profile below
+            if k_max >= 0:  # the LEDs' emission profile, interpolated in cos θ_l
+                for t in range(m):
+                    x = min(max(buf[8, t], zero), one) * dt(k_max)
+                    i0 = min(int(x), k_max - 1)  # x >= 0: truncation is floor
+                    w = x - dt(i0)
+                    v0 = dt(table[j0 + t, i0])
+                    buf[6, t] *= v0 + w * (dt(table[j0 + t, i0 + 1]) - v0)
             if weight.shape[0] > 0:
-                factor *= weight[i, j]
-            ch = min(max(lx * hx + ly * hy + lz * hz, 0.0), 1.0)
-            m = 1.0 - ch
-            fr = f0 + (1.0 - f0) * (m * m) * (m * m) * m
-            wi[i, 0, j], wi[i, 1, j], wi[i, 2, j] = lx, ly, lz
-            h[i, 0, j], h[i, 1, j], h[i, 2, j] = hx, hy, hz
-            led_factor[i, j] = factor
-            fresnel[i, j] = fr
-            spec_factor[i, j] = factor * fr
+                for t in range(m):
+                    buf[6, t] *= dt(weight[i, j0 + t])
+            for a in range(3):
+                for t in range(m):
+                    wi[i, a, j0 + t] = buf[a, t]
+                for t in range(m):
+                    h[i, a, j0 + t] = buf[3 + a, t]
+            for t in range(m):
+                led_factor[i, j0 + t] = buf[6, t]
+            for t in range(m):
+                fresnel[i, j0 + t] = buf[7, t]
+            for t in range(m):
+                spec_factor[i, j0 + t] = buf[6, t] * buf[7, t]
 
 
 _POOL: ThreadPoolExecutor | None = None

@@ -100,7 +100,9 @@ def _fused_point_geometry(rig: RigTensors, position: torch.Tensor, weight: torch
     table = empty if rig.profile_table is None else rig.profile_table.contiguous().numpy()
     w = empty if weight is None else weight.to(dt).contiguous().numpy()
     pos = position.to(dt).contiguous().numpy()
-    leds = [t.contiguous().numpy() for t in (rig.positions, rig.normals, rig.power, rig.camera_position)]
+    # LED positions and normals as rows x, y, z: the kernel's vector loop reads them contiguous
+    leds = [t.contiguous().numpy() for t in (rig.positions.t(), rig.normals.t(), rig.power,
+                                             rig.camera_position)]
     outs = [t.numpy() for t in (wi, h, wo, factor, fresnel, spec)]
 
     def run(sl: slice) -> None:
