@@ -182,6 +182,31 @@ def test_large_rigs_fit_coarse_to_fine_with_the_same_result(gt_rig, mini_rig, mo
     assert np.median(coarse.residual) < 1e-5 and np.median(full.residual) < 1e-5
 
 
+def test_dark_points_leave_the_lit_points_fit_as_alone(gt_rig) -> None:
+    """A chunk with dark points fits its lit ones as rows of the chunk's geometry (not a
+    copy): each lit point's fit is the one it gets in a chunk of lit points only."""
+    from pipeline.fit.flags import FitFlags
+    from pipeline.fit.synthetic import synthetic_set
+
+    data = synthetic_set(gt_rig, 40, seed=6)
+    lit = np.nonzero(data.visible)[0][:24]
+    lum = np.asarray(data.lumitexels, np.float32)[lit]
+    pos = np.asarray(data.positions, np.float32)[lit]
+    alone = fit_lumitexels(gt_rig, lum, pos)
+    dark = np.arange(len(lit)) % 3 == 1
+    mixed_lum = lum.copy()
+    mixed_lum[dark] = 0.0
+    mixed = fit_lumitexels(gt_rig, mixed_lum, pos)
+    assert np.all(mixed.flags[dark] & FitFlags.DARK)
+    assert not np.any(mixed.flags[~dark] & FitFlags.DARK)
+    lit_alone = fit_lumitexels(gt_rig, lum[~dark], pos[~dark])
+    ang = np.degrees(np.arccos(np.clip(np.sum(mixed.normal[~dark] * lit_alone.normal, -1), -1, 1)))
+    assert np.max(ang) < 0.05  # the same fit to the last float32 bits (docs/distributed.md)
+    assert np.allclose(mixed.alpha_x[~dark], lit_alone.alpha_x, rtol=1e-3)
+    assert np.allclose(mixed.residual[~dark], lit_alone.residual, rtol=1e-3, atol=1e-7)
+    assert np.allclose(alone.normal[~dark], lit_alone.normal, atol=1e-3)
+
+
 def test_shared_geometry_and_coarse_only_lm(gt_rig) -> None:
     """A caller's geometry gives the same fit; fine_lm=False stops at the coarse LEDs' solution,
     which on noise-free data is the same minimum; a geometry of other points is refused."""

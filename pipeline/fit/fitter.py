@@ -187,15 +187,15 @@ def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: tor
     ay = ax.clone()
     iterations = torch.zeros(n_pts, dtype=torch.long, device=dev)
     if fit_idx.numel():
-        sub_geo = geo.select(fit_idx) if fit_idx.numel() < n_pts else geo
-        sub_y = grey[fit_idx]
+        # the points to fit as rows of the chunk's geometry: a copy of it for the lit points
+        # of a chunk with dark ones would cost more than their fit's first iterations
+        rows = fit_idx if fit_idx.numel() < n_pts else None
         cgeo = None
         if coarse is not None:  # the coarse LEDs' geometry computed, not gathered (a quarter of the work)
             cw = None if everything else weight[fit_idx][:, coarse]
             cgeo = point_geometry(rig_t.select(coarse), pos[fit_idx], cw)
-        state = _fit_grey(engine, sub_geo, sub_y, settings, cancel, coarse, fine_lm, cgeo)
+        state = _fit_grey(engine, geo, grey, settings, cancel, coarse, fine_lm, cgeo, rows)
         del cgeo
-        del sub_geo
         frame[fit_idx] = state.frame
         ax[fit_idx] = torch.exp(state.log_ax)
         ay[fit_idx] = torch.exp(state.log_ay)
@@ -229,23 +229,29 @@ def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: tor
 
 def _fit_grey(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, settings: LmSettings,
               cancel: Callable[[], bool] | None, coarse: torch.Tensor | None = None,
-              fine_lm: bool = True, cgeo: PointGeometry | None = None) -> LmState:
+              fine_lm: bool = True, cgeo: PointGeometry | None = None,
+              rows: torch.Tensor | None = None) -> LmState:
     """LM from the best start; points left with a poor fit retry from their other starts.
 
     With ``coarse`` (LED indices), starts and LM run first on those LEDs only, and LM on
     all LEDs continues from the coarse result (unless ``fine_lm`` is False: then the coarse
     result, with albedos and cost on all LEDs, is the answer): most iterations then cost a
-    quarter. The retries go the same way. ``cgeo``: ``geo`` on the coarse LEDs, when the
-    caller has it.
+    quarter. The retries go the same way. ``rows``: fit only those points of ``geo`` and
+    ``y`` (the state returned is theirs), without copying ``geo``. ``cgeo``: the fitted
+    points' geometry on the coarse LEDs, when the caller has it.
     """
-    if coarse is None:
+    if coarse is None:  # a small rig: its geometry is cheap to copy
+        if rows is not None:
+            geo, y = geo.select(rows), y[rows]
         starts = ranked_starts(geo, y, settings, engine=engine)
         state = levenberg_marquardt(geo, y, starts[0], settings, cancel, engine=engine)
         return _retry_poor(engine, geo, y, state, starts[1:], settings, cancel, None)
-    cgeo = geo.leds(coarse) if cgeo is None else cgeo
-    cstarts = ranked_starts(cgeo, y[:, coarse], settings, engine=engine)
-    state = _coarse_to_fine(engine, geo, y, cstarts[0], settings, cancel, coarse, fine_lm, cgeo)
-    return _retry_poor(engine, geo, y, state, cstarts[1:], settings, cancel, coarse, fine_lm, cgeo)
+    if cgeo is None:
+        cgeo = (geo if rows is None else geo.select(rows)).leds(coarse)
+    yc = (y if rows is None else y[rows])[:, coarse]
+    cstarts = ranked_starts(cgeo, yc, settings, engine=engine)
+    fit = _CoarseToFine(engine, geo, y, cgeo, yc, rows, settings, cancel, fine_lm)
+    return _retry_poor(engine, geo, y, fit.run(cstarts[0]), cstarts[1:], settings, cancel, fit)
 
 
 def _on_all_leds(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, coarse_state: LmState,
@@ -268,26 +274,58 @@ def first_start(rig: Rig, geo: PointGeometry, y: torch.Tensor, settings: LmSetti
     return _on_all_leds(engine, geo, y, s0)
 
 
-def _coarse_to_fine(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, start: LmState,
-                    settings: LmSettings, cancel: Callable[[], bool] | None, coarse: torch.Tensor,
-                    fine_lm: bool = True, cgeo: PointGeometry | None = None) -> LmState:
-    """LM on the coarse LEDs from ``start`` (a coarse state), then (``fine_lm``) on all LEDs."""
-    cgeo = geo.leds(coarse) if cgeo is None else cgeo
-    cs = levenberg_marquardt(cgeo, y[:, coarse], start, settings, cancel, engine=engine)
-    state = _on_all_leds(engine, geo, y, cs)
-    state.iterations = cs.iterations
-    if not fine_lm:
-        state.converged = cs.converged
+@dataclass
+class _CoarseToFine:
+    """LM on the coarse LEDs, then on all of them, for points ``rows`` of the chunk's ``geo``
+    and ``y`` (None: all); ``cgeo`` and ``yc`` are those points' on the coarse LEDs. States
+    are the points' own (indexed 0 .. len(rows) - 1)."""
+
+    engine: FitEngine
+    geo: PointGeometry
+    y: torch.Tensor
+    cgeo: PointGeometry
+    yc: torch.Tensor
+    rows: torch.Tensor | None
+    settings: LmSettings
+    cancel: Callable[[], bool] | None
+    fine_lm: bool = True
+
+    def chunk_rows(self, idx: torch.Tensor) -> torch.Tensor:
+        """The chunk's rows of the fitted points ``idx``."""
+        return idx if self.rows is None else self.rows[idx]
+
+    def run(self, start: LmState) -> LmState:
+        """Every point from its ``start`` (a coarse state)."""
+        cs = levenberg_marquardt(self.cgeo, self.yc, start, self.settings, self.cancel, engine=self.engine)
+        every = torch.arange(len(self.cgeo), device=self.y.device)
+        state = self.lift(cs, every)
+        if not self.fine_lm:
+            state.converged = cs.converged
+            return state
+        return self.fine(state, every)
+
+    def lift(self, coarse_state: LmState, idx: torch.Tensor) -> LmState:
+        """Coarse states of the points ``idx`` with albedos and cost on all LEDs (and the
+        coarse iterations; not converged on all LEDs yet)."""
+        state = _on_all_leds(self.engine, self.geo, self.y, coarse_state, rows=self.chunk_rows(idx))
+        state.iterations = coarse_state.iterations
         return state
-    return levenberg_marquardt(geo, y, state, settings, cancel, engine=engine)
+
+    def fine(self, state: LmState, idx: torch.Tensor) -> LmState:
+        """LM on all LEDs for the points ``idx`` from their ``state``."""
+        return levenberg_marquardt(self.geo, self.y, state, self.settings, self.cancel, engine=self.engine,
+                                   rows=self.chunk_rows(idx))
 
 
 def _retry_poor(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, state: LmState,
                 alternatives: list[LmState], settings: LmSettings, cancel: Callable[[], bool] | None,
-                coarse: torch.Tensor | None, fine_lm: bool = True, cgeo: PointGeometry | None = None
-                ) -> LmState:
-    """Points whose fit is poor try every alternative start; each keeps its best result."""
-    norm = torch.linalg.vector_norm(y, dim=-1)
+                coarse_to_fine: _CoarseToFine | None) -> LmState:
+    """Points whose fit is poor try every alternative start; each keeps its best result.
+
+    Without ``coarse_to_fine``, ``geo`` and ``y`` are the fitted points'; with it, its own
+    (the chunk's, with the fitted points' rows)."""
+    target = y if coarse_to_fine is None or coarse_to_fine.rows is None else y[coarse_to_fine.rows]
+    norm = torch.linalg.vector_norm(target, dim=-1)
     rel = torch.sqrt(state.cost) / torch.clamp(norm, min=1e-30)
     # "poor": well above the typical residual of this chunk (which reflects its noise level)
     threshold = max(RETRY_RESIDUAL, RETRY_FACTOR * float(rel.median()))
@@ -300,19 +338,18 @@ def _retry_poor(engine: FitEngine, geo: PointGeometry, y: torch.Tensor, state: L
     rep = retry.repeat(k)
     alts = [alt.take(retry) for alt in alternatives]
     stacked = LmState(*(torch.cat([getattr(a, f) for a in alts]) for f in LmState.__dataclass_fields__))
-    if coarse is None:
+    if coarse_to_fine is None:
         cand = levenberg_marquardt(geo, y, stacked, settings, cancel, engine=engine, rows=rep)
     else:
         # coarse LM for every alternative, then all LEDs only for each point's best of them
-        cgeo = geo.leds(coarse) if cgeo is None else cgeo
-        cs = levenberg_marquardt(cgeo, y[:, coarse], stacked, settings, cancel, engine=engine, rows=rep)
-        lifted = _on_all_leds(engine, geo, y, cs, rows=rep)
+        fit = coarse_to_fine
+        cs = levenberg_marquardt(fit.cgeo, fit.yc, stacked, settings, cancel, engine=engine, rows=rep)
+        lifted = fit.lift(cs, rep)
         pick = torch.argmin(lifted.cost.view(k, m), dim=0) * m + torch.arange(m, device=y.device)
         best_alt = lifted.take(pick)
-        best_alt.iterations = cs.iterations[pick]
+        # a start whose coarse LM converged keeps that (its LM on all LEDs is skipped)
         best_alt.converged = cs.converged[pick]
-        cand = (levenberg_marquardt(geo, y, best_alt, settings, cancel, engine=engine, rows=retry)
-                if fine_lm else best_alt)
+        cand = fit.fine(best_alt, retry) if fit.fine_lm else best_alt
         k = 1
     best = state.take(retry)
     for j in range(k):
