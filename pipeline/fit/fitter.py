@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -37,6 +37,11 @@ RETRY_FACTOR = 3.0  # ... when it is also this many times the chunk's median
 # rigs with at least this many LEDs are fitted coarse to fine: starts and LM first on every
 # other row and column of each board (a quarter of the LEDs), then LM on all of them
 COARSE_MIN_LEDS = 2048
+# the LM on all LEDs after the coarse one stops at the first accepted step that lowers the
+# cost by less than this (relative): it starts at the coarse optimum, and on decoded
+# lumitexels its further steps (ftol 1e-5) changed the cost by 0.1 % at the median while
+# taking 6 iterations at 4x a coarse one's price (docs/fitting.md, "Coarse to fine")
+FINE_FTOL = 1e-3
 
 
 def coarse_leds(rig: Rig) -> np.ndarray | None:
@@ -312,8 +317,9 @@ class _CoarseToFine:
         return state
 
     def fine(self, state: LmState, idx: torch.Tensor) -> LmState:
-        """LM on all LEDs for the points ``idx`` from their ``state``."""
-        return levenberg_marquardt(self.geo, self.y, state, self.settings, self.cancel, engine=self.engine,
+        """LM on all LEDs for the points ``idx`` from their ``state`` (to FINE_FTOL)."""
+        settings = replace(self.settings, ftol=max(self.settings.ftol, FINE_FTOL))
+        return levenberg_marquardt(self.geo, self.y, state, settings, self.cancel, engine=self.engine,
                                    rows=self.chunk_rows(idx))
 
 
