@@ -104,10 +104,14 @@ def _render_measurements(params: Any, rig_t: Any, patterns: torch.Tensor, step: 
 def _reconstruct_peak(session: str, out: str, chunks: int, chunk_pixels: int, size: int, device: str,
                       threads: int) -> dict[str, Any]:
     """In a fresh process: reconstruct the first ``chunks`` chunks; peak RSS and timing."""
+    from pipeline.fit.warmup import warm_up
     from pipeline.reconstruct import reconstruct_steps
 
     if threads:
         torch.set_num_threads(threads)
+    # the fitting kernels compiled (or loaded) before the clock starts: a machine compiles them
+    # once (make setup does), and ~40 s of compiling is not the reconstruction's throughput
+    warm_up_s = warm_up()
     start = peak_rss_mib()
     fitted, total, t0 = 0, 0, time.perf_counter()
     for ev in reconstruct_steps(session, out, device=device, chunk_pixels=chunk_pixels, resolution=size):
@@ -118,7 +122,8 @@ def _reconstruct_peak(session: str, out: str, chunks: int, chunk_pixels: int, si
                 break
     seconds = time.perf_counter() - t0
     return {"pixels_to_fit": total, "pixels_fitted": fitted, "peak_rss_mib": round(peak_rss_mib(), 1),
-            "rss_mib_at_start": round(start, 1), "seconds_reconstructing": round(seconds, 1),
+            "rss_mib_at_start": round(start, 1), "kernels_warm_up_s": round(warm_up_s, 1),
+            "seconds_reconstructing": round(seconds, 1),
             "pixels_per_s": fitted / max(seconds, 1e-9)}
 
 

@@ -48,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
         print_json(r)
     else:
         print(f"{r['rig']}, {r['size']}x{r['size']} px, {r['num_patterns']} patterns: peak RSS "
-              f"{r['peak_rss_mib']:.0f} MiB ({r['rss_mib_at_start']:.0f} MiB after imports), "
+              f"{r['peak_rss_mib']:.0f} MiB ({r['rss_mib_at_start']:.0f} MiB after imports and the "
+              f"fitting kernels' warm-up, {r['kernels_warm_up_s']:.0f} s), "
               f"{r['pixels_fitted']} of {r['pixels_to_fit']} pixels fitted, "
               f"{r['pixels_per_s']:.1f} px/s in {r['seconds_reconstructing']:.0f} s")
     return 0
