@@ -12,7 +12,7 @@ def test_memory_bench_reconstructs_its_chunks_in_a_fresh_process(tmp_path) -> No
     assert s.complete and not s.missing() and s.num_images == 16 and s.image_size() == (24, 24)
     assert r["pixels_fitted"] == 64 and r["pixels_to_fit"] > 64
     assert r["peak_rss_mib"] >= r["rss_mib_at_start"] > 50
-    assert r["kernels_warm_up_s"] >= 0  # before the clock: compiling is not the throughput
+    assert r["kernels_warm_up_s"] > 0  # run before the clock: compiling is not the throughput
     assert (tmp_path / "maps" / ".partial" / "chunk_00000.npz").exists()  # stopped after one chunk
 
 
