@@ -344,3 +344,34 @@ def test_the_kernel_cache_is_keyed_by_every_kernel_module(tmp_path) -> None:
     assert kernels.kernel_sources_hash(tmp_path) is None
     assert str(kernels.kernel_cache_dir(Path(numba.config.CACHE_DIR).parent)) == numba.config.CACHE_DIR
     assert Path(numba.config.CACHE_DIR).name == f"numba-kernels-{before}"
+
+
+@pytest.mark.parametrize("saturation", [None, 0.5])
+def test_screening_kernels_match_the_torch_expressions(gt_rig, saturation: float | None,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled screen: the grey mean is torch's to the bit where every entry counts; a
+    chunk with a NaN, an infinity or a clipped entry goes to the exact torch path (None); the
+    lit-LED count and diffuse reference are the torch ones."""
+    from pipeline.fit import screen
+    from pipeline.fit.fitter import _entry_weights
+
+    gen = torch.Generator().manual_seed(3)
+    rgb = torch.rand(12, 3, gt_rig.num_leds, generator=gen) * 0.4
+    grey = screen.clean_grey(rgb, saturation)
+    assert grey is not None and torch.equal(grey, rgb.mean(dim=1))
+    weight = _entry_weights(rgb, saturation)[0]
+    assert bool((weight == 1).all())
+    for spoil in (math.nan, math.inf, 0.9):  # 0.9: at or above the saturation
+        bad = rgb.clone()
+        bad[5, 1, 17] = spoil
+        if spoil == 0.9 and saturation is None:  # no saturation given: a plateau at the top clips
+            bad[5, :, 17:20] = 0.9
+        assert screen.clean_grey(bad, saturation) is None, spoil
+        assert not bool((_entry_weights(bad, saturation)[0] == 1).all()), spoil
+    geo = point_geometry(RigTensors.from_rig(gt_rig), (torch.rand(12, 3, generator=gen) - 0.5) * 80)
+    geo.led_factor[3, 40:] = 0.0  # a point that few LEDs light
+    ref, lit = screen.lit_reference(geo)
+    monkeypatch.setenv("LUMISTAGE_FIT_KERNELS", "0")
+    ref_t, lit_t = screen.lit_reference(geo)
+    assert torch.equal(lit, lit_t) and float(lit[3]) <= 40
+    assert torch.allclose(ref, ref_t, rtol=1e-5)

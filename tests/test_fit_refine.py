@@ -118,7 +118,9 @@ def test_restarts_find_the_lobe_a_bad_start_misses_and_never_end_worse(mini_rig,
     again = refine_with_measurements(mini_rig, bad, meas, patterns, pos, noise=0.0)
     r_plain = _measurement_residual(mini_rig, plain, meas, patterns, pos)
     r_again = _measurement_residual(mini_rig, again, meas, patterns, pos)
-    assert np.all(r_again <= r_plain * 1.001 + 1e-6)
+    # (1e-5: noise-free residuals of 1e-7 .. 1e-6 are at float32's resolution, and the two
+    # runs' first fits can part in their last bits, docs/distributed.md; this failed once at 1e-6)
+    assert np.all(r_again <= r_plain * 1.001 + 1e-5)
     stuck = r_plain > 0.01
     assert stuck.sum() >= 3, "the bad start must leave some points in the wrong valley"
     solved = r_again[stuck] < 1e-4

@@ -10,7 +10,6 @@ chunk entirely on ``device``; ``progress(done, total)`` is called after every ch
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
 
@@ -18,6 +17,7 @@ import numpy as np
 import torch
 
 from pipeline.errors import CancelledError, LumistageError
+from pipeline.fit import screen
 from pipeline.fit.engines import FitEngine, select_engine
 from pipeline.fit.engines.base import ColourFit
 from pipeline.fit.flags import FitFlags
@@ -163,26 +163,30 @@ def _fit_chunk(engine: FitEngine, rig_t: RigTensors, rgb: torch.Tensor, pos: tor
                coarse: torch.Tensor | None = None, given: torch.Tensor | None = None,
                geometry: PointGeometry | None = None, fine_lm: bool = True) -> FitResult:
     n_pts, dt, dev = rgb.shape[0], rgb.dtype, rgb.device
-    weight, saturated, invalid = _entry_weights(rgb, saturation, given)
-    everything = bool((weight == 1).all())
-    if not everything:  # entries left out: zero them (the common all-ones case skips the copy)
-        rgb = torch.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0) * weight.unsqueeze(1)
-    grey = rgb.mean(dim=1)
+    flags = torch.zeros(n_pts, dtype=torch.int64, device=dev)
+    # a chunk whose entries all count (finite, unclipped: the common case) is screened by one
+    # compiled pass; the others, or off the CPU kernels, by the exact torch expressions
+    grey = screen.clean_grey(rgb, saturation) if given is None else None
+    weight = None
+    if grey is None:
+        weight, saturated, invalid = _entry_weights(rgb, saturation, given)
+        if not bool((weight == 1).all()):  # entries left out: zero them
+            rgb = torch.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0) * weight.unsqueeze(1)
+        else:
+            weight = None
+        grey = rgb.mean(dim=1)
+        flags[saturated] |= int(FitFlags.SATURATED)
+        flags[invalid] |= int(FitFlags.INVALID_INPUT)
+    everything = weight is None
     # the caller's unweighted geometry is this chunk's as it stands when every entry counts
     geo = geometry if geometry is not None and everything else point_geometry(rig_t, pos, weight)
-    flags = torch.zeros(n_pts, dtype=torch.int64, device=dev)
-    flags[saturated] |= int(FitFlags.SATURATED)
-    flags[invalid] |= int(FitFlags.INVALID_INPUT)
 
-    # darkness relative to a flat, faint diffuse point at the same place (its Md: n = z)
+    # darkness relative to a flat, faint diffuse point at the same place (its Md: n = z); the
+    # LEDs that light a point are counted on the geometry, whose factors carry the weights
     flat = frame_from(torch.tensor([[0.0, 0.0, 1.0]], dtype=dt, device=dev).expand(n_pts, 3))
-    ref = torch.linalg.vector_norm(geo.led_factor * torch.clamp(geo.wi[:, 2], min=0), dim=-1) / math.pi
-    ref = ref * (geo.wo[:, 2] > 0)
+    ref, lit = screen.lit_reference(geo)
     dark = torch.linalg.vector_norm(grey, dim=-1) <= DARK_RATIO * ref
-    if everything:  # the count of lit LEDs as a float sum (exact below 2^24): 5x faster than a bool one
-        few = (geo.led_factor > 0).to(dt).sum(dim=-1) < 8
-    else:
-        few = ((weight > 0) & (geo.led_factor > 0)).sum(dim=-1) < 8
+    few = lit < 8
     flags[dark] |= int(FitFlags.DARK)
     flags[few & ~dark] |= int(FitFlags.FEW_SAMPLES)
     fit_idx = torch.nonzero(~dark & ~few).squeeze(-1)

@@ -45,7 +45,8 @@ except ImportError:  # pragma: no cover - numba is a dependency; this guards bro
 
 # every module whose compiled code goes into a cached kernel (a kernel includes the helpers
 # it calls from other modules)
-KERNEL_MODULES = ("kernels.py", "lm_kernel.py", "colour_kernel.py", "confidence_kernel.py")
+KERNEL_MODULES = ("kernels.py", "lm_kernel.py", "colour_kernel.py", "confidence_kernel.py",
+                  "screen_kernel.py")
 
 
 def kernel_sources_hash(folder: Path | None = None) -> str | None:
@@ -85,7 +86,13 @@ if numba is not None:  # before the kernels below are declared: their cache loca
         numba.config.CACHE_DIR = str(_cache)
 
 
-def njit(fn: Callable[..., object] | None = None, *, inline: bool = False) -> Callable[..., object]:
+# fast-math without the flags that assume no NaN or infinity (a kernel that tests for them
+# must keep them) and without reciprocal division (x / 3 stays torch's x / 3)
+NAN_SAFE_FASTMATH = frozenset({"nsz", "contract", "afn", "reassoc"})
+
+
+def njit(fn: Callable[..., object] | None = None, *, inline: bool = False,
+         fastmath: bool | frozenset[str] = True) -> Callable[..., object]:
     """Compile ``fn`` with numba when it is first called (GIL released); as is without numba.
 
     Compiled code is cached on disk (in :func:`kernel_cache_dir`), so only the first fit on
@@ -93,11 +100,12 @@ def njit(fn: Callable[..., object] | None = None, *, inline: bool = False) -> Ca
     without sources) every process compiles.
     """
     if fn is None:  # used as @njit(inline=True)
-        return lambda f: njit(f, inline=inline)
+        return lambda f: njit(f, inline=inline, fastmath=fastmath)
     if numba is None:  # pragma: no cover
         return fn
     # inline: per-LED helpers, merged into their callers' loops (a call per LED is 10x slower)
-    options = {"nogil": True, "fastmath": True, "error_model": "numpy",
+    options = {"nogil": True, "fastmath": set(fastmath) if isinstance(fastmath, frozenset) else fastmath,
+               "error_model": "numpy",
                "inline": "always" if inline else "never"}
     try:
         return numba.njit(cache=True, **options)(fn)
