@@ -57,6 +57,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "(default 150; empty: none)")
     v.add_argument("--seed", type=int, default=0, help="camera noise and validation-light seed")
     v.set_defaults(func=run_validation_ranking)
+    li = sub.add_parser("lobe-identifiability", help="do a model's patterns pin a lobe down under noise",
+                        description="Render points of a known material, measure them through each model's "
+                        "uint8 patterns with relative noise, refine against the measurements from the "
+                        "ground truth (no decoder) and print how far the lobe moves; the OLAT fit of the "
+                        "same points beside it (docs/reconstruction.md).")
+    li.add_argument("--model", default="kang2018-32,kang2018-32-pca",
+                    help="comma-separated models of one rig (default kang2018-32,kang2018-32-pca)")
+    li.add_argument("--material", default="checker-cream,checker-red,brushed-disc,brushed-surround",
+                    help="comma-separated names (checker-cream, checker-red, brushed-disc, brushed-surround) "
+                    "or rho_d:rho_s:alpha_x:alpha_y")
+    li.add_argument("--noise", default="0,0.003,0.012", help="comma-separated relative noise levels")
+    li.add_argument("--points", type=int, default=48, help="points per material (default 48)")
+    li.add_argument("--seed", type=int, default=0, help="positions and noise seed")
+    li.add_argument("--no-olat", dest="olat", action="store_false", help="skip the OLAT fit")
+    li.add_argument("--json", action="store_true", help="print the rows as JSON")
+    li.set_defaults(func=run_lobe_identifiability)
     c = sub.add_parser("confidence-calibration", help="predicted uncertainty against actual error (virtual)",
                        description="Bin the texels of maps folders reconstructed from virtual sessions by "
                        "their predicted standard deviation (normal_std.exr, alpha_log_std.exr) and compare "
@@ -66,6 +82,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--out", required=True, help="output folder")
     c.add_argument("--bins", type=int, default=8, help="equal-count bins (default 8)")
     c.set_defaults(func=run_confidence_calibration)
+
+
+def run_lobe_identifiability(args: argparse.Namespace) -> int:
+    from app.cli.common import print_json
+    from pipeline.errors import LumistageError
+    from pipeline.experiments.lobe_identifiability import identifiability
+
+    try:
+        noises = [float(v) for v in args.noise.split(",")]
+    except ValueError:
+        raise LumistageError(f"--noise: expected comma-separated numbers, got {args.noise!r}") from None
+    materials = [m for m in args.material.split(",") if m.strip()]
+    rows = identifiability([m for m in args.model.split(",") if m.strip()], materials, noises,
+                           args.points, args.seed, args.olat, log=lambda s: print(s, flush=True))
+    if args.json:
+        print_json(rows)
+    return 0
 
 
 def run_validation_ranking(args: argparse.Namespace) -> int:
