@@ -133,6 +133,46 @@ def test_an_exposure_of_whole_pwm_periods_sees_no_banding_and_no_flicker(mini_ri
         handle.stop()
 
 
+def test_a_settled_frame_of_whole_periods_skips_the_row_integrals_and_sees_the_same(mini_rig, sample,
+                                                                                    monkeypatch):
+    """The shortcut is row_duties' closed form: the frame is the pattern's radiance, as the per-row
+    integrals give it, and the integrals still run where they matter (a part period, or before
+    the settle)."""
+    from pipeline.acquisition import virtual_camera
+    from pipeline.acquisition.sensor_model import is_whole_periods
+
+    assert is_whole_periods(0.004, LedTiming(1000.0)) and not is_whole_periods(0.0045, LedTiming(1000.0))
+    assert not is_whole_periods(0.0004, LedTiming(1000.0))  # under one period
+    handle, client, cam = _timed_camera(mini_rig, sample, settle_s=0.0)
+    calls = []
+
+    def counted(*args, **kwargs):
+        calls.append(args[3])  # the exposure
+        return row_duties(*args, **kwargs)
+
+    monkeypatch.setattr(virtual_camera, "row_duties", counted)
+    try:
+        pattern = np.random.default_rng(4).integers(0, 256, mini_rig.num_leds).astype(np.uint8)
+        client.upload_and_verify(pattern[None])
+        client.show(0)
+        quick = cam._timed_radiance(0.004)
+        assert calls == []
+        np.testing.assert_array_equal(quick, cam.radiance(pattern / 255.0))
+        # what the integrals would have said for that frame, at any PWM phase: the pattern itself
+        duty = pattern / 255.0
+        for phase in (0.0, 0.00037, 0.00091):
+            rows = row_duties(duty, duty, 0.0, 0.004, cam.led_timing, phase, cam.height, cam.line_time_s)
+            np.testing.assert_allclose(rows, np.broadcast_to(duty, rows.shape), rtol=0, atol=1e-9)
+        cam.led_timing = LedTiming(1000.0, settle_s=1e6)  # not settled: the integrals decide
+        assert not np.array_equal(cam._timed_radiance(0.004), quick)  # the previous (dark) pattern
+        cam.led_timing = LedTiming(1000.0, settle_s=0.0)
+        cam._timed_radiance(0.0045)  # a part period: banding
+        assert calls == [0.004, 0.0045]
+    finally:
+        client.close()
+        handle.stop()
+
+
 @pytest.mark.parametrize("keep_rules", [True, False])
 def test_capture_waits_for_the_settle_time_and_keeps_whole_periods(tmp_path, mini_rig, sample, keep_rules):
     """A 60 ms settle time: a capture that waits for it and exposes whole periods records each

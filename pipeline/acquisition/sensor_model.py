@@ -81,6 +81,12 @@ def _on_time(duty: np.ndarray, t: np.ndarray, period: float) -> np.ndarray:
     return n * duty * period + np.minimum(t - n * period, duty * period)
 
 
+def is_whole_periods(exposure_s: float, timing: LedTiming, rel_tol: float = 1e-9) -> bool:
+    """Whether ``exposure_s`` is a whole number (at least one) of PWM periods."""
+    n = exposure_s / timing.period_s
+    return round(n) >= 1 and abs(n - round(n)) <= rel_tol * n
+
+
 def row_duties(previous: np.ndarray, current: np.ndarray, since_change_s: float, exposure_s: float,
                timing: LedTiming, phase_s: float, rows: int, line_time_s: float) -> np.ndarray:
     """Mean LED duty each row saw over its exposure window: (rows, c).

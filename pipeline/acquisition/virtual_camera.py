@@ -32,6 +32,7 @@ from pipeline.acquisition.sensor_model import (
     LedTiming,
     SensorEffects,
     fixed_pattern,
+    is_whole_periods,
     row_duties,
     vignetting,
 )
@@ -191,7 +192,12 @@ class VirtualCamera:
         # once settled only the PWM phase matters, and that is drawn per frame: clamping keeps
         # the integrals small numbers (exact) however long ago the pattern changed
         since = min(time.monotonic() - changed_at, self.led_timing.settle_s)
-        phase = float(self._rng.uniform(0.0, self.led_timing.period_s))
+        phase = float(self._rng.uniform(0.0, self.led_timing.period_s))  # drawn either way: same stream
+        if since >= self.led_timing.settle_s and is_whole_periods(exposure_s, self.led_timing):
+            # every row's window opens after the settle and spans whole periods, so each row saw
+            # exactly ``current`` (row_duties' closed form); computing the (rows, LEDs) integrals
+            # to find that out was 60 % of a kang2018 OLAT image's capture time
+            return self.radiance(current)
         duties = row_duties(np.asarray(previous, np.float64), np.asarray(current, np.float64),
                             since, exposure_s, self.led_timing, phase, self.height, self.line_time_s)
         if np.allclose(duties, current[None], rtol=0, atol=1e-9):
