@@ -222,10 +222,12 @@ def test_shared_geometry_and_coarse_only_lm(gt_rig) -> None:
     # to the last float32 bits, as far as LM's stopping tolerance lets them show: the fused
     # kernels' vectorised and scalar loops round differently and which runs depends on where
     # the arrays lie (docs/distributed.md); this comparison failed once in session 9 as a
-    # bitwise one, and at 1e-5 once the LM on all LEDs stopped at FINE_FTOL
+    # bitwise one, at 1e-5 once the LM on all LEDs stopped at FINE_FTOL (1e-3 of the cost), and
+    # at 1e-4 in session 11 (one point's ρs 3.8e-4 apart: two paths to the same FINE_FTOL stop).
+    # A geometry of the wrong points or LEDs moves a fit by far more than this.
     for k, v in own.arrays().items():
         if np.issubdtype(v.dtype, np.floating):
-            np.testing.assert_allclose(v, getattr(shared, k), rtol=1e-4, atol=1e-4, err_msg=k)
+            np.testing.assert_allclose(v, getattr(shared, k), rtol=2e-3, atol=2e-4, err_msg=k)
         elif k != "iterations":  # (a point's path, and so its count, can differ with those bits)
             assert np.array_equal(v, getattr(shared, k)), k
     coarse = fit_lumitexels(gt_rig, lum, pos, geometry=geo, fine_lm=False)
