@@ -89,6 +89,19 @@ def test_a_bad_device_url_reaches_the_user(window, qtbot):
     assert any(rep.message in line for line in window.log_panel.lines())
 
 
+def test_the_model_picker_shows_the_loaded_model_and_offers_the_rigs_own(window, qtbot):
+    p = window.panels[Step.PATTERNS]
+    p.load("mini-16-pca")
+    qtbot.waitUntil(lambda: window.state.model is not None and not window.pool.busy(), timeout=20_000)
+    assert p.model_combo.currentData() == "mini-16-pca"  # the picker says what is loaded
+    window.panels[Step.RIG].select_rig("kang2018")
+    assert window.state.model is None  # unloaded: made for mini
+    assert p.model_combo.currentData() == "kang2018-32"  # a model made for the new rig
+    p.load_button.click()
+    qtbot.waitUntil(lambda: window.state.model is not None, timeout=60_000)
+    assert window.state.model.rig_name == "kang2018" and p.model_combo.currentData() == "kang2018-32"
+
+
 def test_model_for_another_rig_is_refused_clearly(window, qtbot):
     window.panels[Step.RIG].select_rig("kang2018-gt")
     assert window.state.rig.name == "kang2018-gt"

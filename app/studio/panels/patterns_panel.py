@@ -67,6 +67,16 @@ def train_job(token, run: Path, rig, patterns: int, steps: int):
     return run / "model"
 
 
+def shipped_rig_name(name: str) -> str | None:
+    """The rig a shipped model was made for, from its model.json (None where it cannot be read)."""
+    from pipeline.ldae.modelio import read_sidecar, resolve_model_path
+
+    try:
+        return str(read_sidecar(resolve_model_path(name))["rig"]["name"])
+    except (LumistageError, OSError):
+        return None
+
+
 def model_name(model) -> str:
     """A model's name for people: its folder, or the training run's folder for a run's model/."""
     return model_name_of_folder(Path(str(model.path)))
@@ -204,9 +214,30 @@ class PatternsPanel(Panel):
                           "calibrated rig")
             else:
                 self.mark(StepState.ATTENTION, "load a model for this rig")
+        if self.state.model is None:  # the picker offers what fits the rig, not the last rig's model
+            self._offer_model_for(rig)
         if not self._remembered_tried and self.state.model is None:
             self._remembered_tried = True
             self.load(self.ctx.settings.get("model"), remembered=True)
+
+    def _choose(self, key: str, label: str) -> None:
+        """Make ``key`` (a shipped model's name or a model folder) the picker's choice, adding it
+        if it is not listed."""
+        i = self.model_combo.findData(key)
+        if i < 0:
+            self.model_combo.addItem(label, key)
+            i = self.model_combo.count() - 1
+        self.model_combo.setCurrentIndex(i)
+
+    def _offer_model_for(self, rig) -> None:
+        """With no model loaded, pick a shipped model made for ``rig`` unless the choice is one."""
+        current = self.model_combo.currentData()
+        if current in SHIPPED and shipped_rig_name(current) == rig.name:
+            return
+        for name in SHIPPED:
+            if shipped_rig_name(name) == rig.name:
+                self._choose(name, name)
+                return
 
     def _browse(self) -> None:
         folder = QFileDialog.getExistingDirectory(self, "Model folder")
@@ -247,6 +278,8 @@ class PatternsPanel(Panel):
             return
         self.baseline = baseline
         self.state.set_model(model)
+        shipped = model_name(model) in SHIPPED
+        self._choose(model_name(model) if shipped else str(model.path), model_name(model))  # what is loaded
         self.ctx.settings.set("model", str(model.path) if model_name(model) not in SHIPPED
                               else model_name(model))
         metrics = model.sidecar.get("metrics", {}) if hasattr(model, "sidecar") else {}
