@@ -131,6 +131,29 @@ def test_the_capture_preview_shows_its_histogram_and_clipping(qtbot, tmp_path):
     w.close()
 
 
+def test_the_capture_preview_meters_as_the_capture_does(qtbot, tmp_path):
+    """With "meter automatically" the preview frame is taken at the metered exposure, so it shows
+    what the capture will see; without it, at the set exposure (here far too long: saturated)."""
+    w = make_window(qtbot, tmp_path)
+    cap = w.panels[Step.CAPTURE]
+    frames = []
+    real = cap._show_preview
+    cap._show_preview = lambda frame, *a, **k: (frames.append(frame), real(frame, *a, **k))
+    cap.exposure_ms.setValue(cap.exposure_ms.maximum())
+    for taken, metered in enumerate((True, False)):
+        cap.auto_exposure.setChecked(metered)
+        cap.preview_button.click()
+        qtbot.waitUntil(lambda taken=taken: len(frames) > taken and not w.pool.busy(), timeout=60_000)
+        clipped = float(np.mean(frames[-1] >= 4095 * 0.97))
+        if metered:
+            assert "metered as the capture meters" in cap.progress.text()
+            assert clipped < 0.05 and frames[-1].max() > 400, (clipped, frames[-1].max())
+        else:
+            assert "shorten the exposure" in cap.progress.text() and clipped > 0.2
+    qtbot.waitUntil(lambda: not w.pool.active, timeout=30_000)
+    w.close()
+
+
 def test_parameter_maps_zoom_pan_and_cursor_together(qtbot):
     from PySide6.QtCore import QPoint
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -135,17 +136,26 @@ def make_camera(_token, spec: str, rig, virtual, binning: int, seed: int = 0):
     return camera
 
 
-def preview_job(_token, camera, client, pattern: np.ndarray | None, exposure_s: float):
-    """Worker job: light a pattern (or every LED at a quarter) and take one frame."""
-    c = client.info().num_leds
+def preview_job(_token, camera, client, pattern: np.ndarray | None, exposure_s: float, meter: bool = False):
+    """Worker job: light a pattern (or every LED at a quarter) and take one frame after the LEDs'
+    settle time; with ``meter``, at the exposure the capture's metering would choose (whole PWM
+    periods) instead of ``exposure_s``. Returns (frame, exposure in seconds)."""
+    info = client.info()
+    c = info.num_leds
     if pattern is not None:
         client.upload_pattern(0, pattern)
         client.show(0)
     else:
         client.set_leds(list(range(c)), [64] * c)
-    frame = camera.capture(exposure_s)
-    client.all_off()
-    return frame
+    try:
+        time.sleep(info.settle_s)  # until then the LEDs may still show what was lit before
+        if meter:
+            meter_exposure = need_attr("pipeline.acquisition.hdr", "meter_exposure", "Preview")
+            exposure_s = meter_exposure(camera, None, period_s=1.0 / info.pwm_hz if info.pwm_hz else None)
+        frame = camera.capture(exposure_s)
+    finally:
+        client.all_off()
+    return frame, exposure_s
 
 
 class _TokenBridge:
@@ -509,8 +519,10 @@ class CapturePanel(Panel):
         def go(camera) -> None:
             if pattern is not None:
                 self.state.note_slot_written(0, pattern)
-            self.ctx.run("preview", preview_job, camera, client, pattern, exposure,
-                         on_return=self._show_preview, context="Preview")
+            metered = self.auto_exposure.isChecked()
+            self.ctx.run("preview", preview_job, camera, client, pattern, exposure, metered,
+                         on_return=lambda result: self._show_preview(*result, metered=metered),
+                         context="Preview")
 
         self.with_camera(go)
 
@@ -526,7 +538,8 @@ class CapturePanel(Panel):
             rgb[clipped] = (255, 0, 255)
         self.preview.set_image(rgb_to_qimage(rgb))
 
-    def _show_preview(self, frame: np.ndarray) -> None:
+    def _show_preview(self, frame: np.ndarray, exposure_s: float | None = None,
+                      metered: bool = False) -> None:
         full = FULL_COUNTS
         sat = float(np.mean(frame >= full * CLIP_FRACTION)) * 100
         self._preview_frame = frame
@@ -535,8 +548,13 @@ class CapturePanel(Panel):
         self.histogram_label.setText(self.histogram.summary())
         advice = (" — shorten the exposure" if sat > 5
                   else " — lengthen the exposure" if frame.max() < 400 else "")
-        self._say(f"preview at {self.exposure_ms.value():g} ms: max {float(frame.max()):.0f} of 4095 "
-                  f"counts, {sat:.1f} % saturated{advice} (capture meters its own exposure)")
+        if metered:
+            advice = ""  # the metering chose it; the capture brackets around its own metering
+        ms = self.exposure_ms.value() if exposure_s is None else exposure_s * 1000
+        how = ("metered as the capture meters" if metered else "capture meters its own exposure"
+               if self.auto_exposure.isChecked() else "the set exposure")
+        self._say(f"preview at {ms:.3g} ms: max {float(frame.max()):.0f} of 4095 "
+                  f"counts, {sat:.1f} % saturated{advice} ({how})")
         if self.state.step_state(Step.CAPTURE) == StepState.NOT_STARTED:
             self.mark(StepState.NOT_STARTED, "preview taken — Start capture")
 
