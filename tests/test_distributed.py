@@ -170,7 +170,9 @@ def test_cli_reconstruct_and_batch_on_a_scheduler(cluster, patterns_session, pla
     out = tmp_path / "maps"
     assert main(["reconstruct", str(patterns_session), "--out", str(out), "--scheduler", cluster.address,
                  "--chunk", str(CHUNK)]) == 0
-    assert f"Dask cluster at {cluster.address}: 2 workers" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert f"Dask cluster at {cluster.address}: 2 workers" in printed
+    assert "confidence (medians): normal ±" in printed  # what the maps' confidence says, in one line
     assert_same_maps(out, plain_maps[0])
     missing = tmp_path / "no-such-session"
     code = main(["batch", "reconstruct", str(patterns_session), str(missing), "--out-root",

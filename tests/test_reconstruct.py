@@ -355,3 +355,22 @@ def test_a_session_moved_with_its_model_still_reconstructs(patterns_session, tmp
     manifest.write_text(json.dumps(doc))
     with pytest.raises(LumistageError, match="model is not at"):
         Session.open(moved / "session").locate("model")
+
+
+def test_the_confidence_summary_names_the_undetermined_roughness() -> None:
+    from pipeline.maps.confidence import ConfidenceMaps, summary_text
+
+    shape = (4, 5)
+    normal = np.full(shape, 0.3, np.float32)
+    lx = np.full(shape, 0.1, np.float32)
+    ly = lx.copy()
+    ly[0] = 1.0  # a row of texels whose roughness is known only to a factor e
+    mask = np.ones(shape, bool)
+    mask[3] = False  # outside the sample: the caps, not counted
+    normal[3], lx[3], ly[3] = 90.0, 5.0, 5.0
+    text = summary_text(ConfidenceMaps(normal, normal, lx, ly), mask)
+    assert text.startswith("confidence (medians): normal ±0.3°, roughness within a factor 1.1")
+    assert "undetermined (beyond a factor 1.65) on 33 % of the texels" in text
+    assert "undetermined" not in summary_text(ConfidenceMaps(normal, normal, lx, lx), mask)
+    assert summary_text(ConfidenceMaps(normal, normal, lx, ly), np.zeros(shape, bool)) == \
+        "confidence: no texel to summarise"

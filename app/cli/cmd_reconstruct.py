@@ -59,7 +59,13 @@ def run(args: argparse.Namespace) -> int:
                                     noise=args.noise, decode=args.decode, runner=runner):
             print(f"[{ev.stage} {ev.done}/{ev.total}] {ev.message}", flush=True)
     from pipeline.acquisition.session import Session
+    from pipeline.maps.confidence import load_confidence, summary_text
+    from pipeline.maps.svbrdf import load_maps
 
+    maps = load_maps(args.out)
+    confidence = load_confidence(args.out, maps.shape)
+    if confidence is not None:
+        print(summary_text(confidence, maps.mask))
     session = Session.open(args.session)
     if session.validation_count:  # what to run next (docs/validation.md)
         print(f"next: lumistage validate {args.session} {args.out} (the session holds "

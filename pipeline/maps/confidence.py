@@ -28,6 +28,9 @@ FILES = ("normal_std.exr", "tangent_std.exr", "alpha_log_std.exr", "confidence.j
 STEMS = ("normal_std", "tangent_std", "alpha_log_std")
 PREVIEW_NORMAL_DEG = 10.0  # normal_std.png: 0 .. this many degrees
 PREVIEW_LOG_ALPHA = 1.0  # alpha_log_std.png: 0 .. this (the larger of the two)
+# a texel's roughness counts as undetermined where the larger std of ln α exceeds this: a factor
+# of e^0.5 = 1.65 either way (docs/reconstruction.md, "Are the lobes in the measurements?")
+UNDETERMINED_LOG_ALPHA = 0.5
 
 
 @dataclass
@@ -90,3 +93,22 @@ def load_confidence(folder: str | Path, shape: tuple[int, int] | None = None) ->
     shape = shape or normal.shape
     alpha = plane("alpha_log_std.exr", 3)
     return ConfidenceMaps(normal, plane("tangent_std.exr", 1), alpha[..., 0], alpha[..., 1], meta)
+
+
+def summary_text(conf: ConfidenceMaps, mask: np.ndarray | None = None) -> str:
+    """One line for people: the median uncertainty of the normal and the roughness over ``mask``
+    (the maps' mask; every texel without one), and the share of texels whose roughness the
+    photographs leave undetermined (UNDETERMINED_LOG_ALPHA)."""
+    sel = np.ones(conf.shape, bool) if mask is None else np.asarray(mask, bool)
+    if not sel.any():
+        return "confidence: no texel to summarise"
+    log_alpha = np.maximum(conf.log_alpha_x_std, conf.log_alpha_y_std)[sel]
+    normal = float(np.median(conf.normal_std_deg[sel]))
+    factor = float(np.exp(np.median(log_alpha)))
+    undetermined = float(np.mean(log_alpha > UNDETERMINED_LOG_ALPHA)) * 100
+    text = f"confidence (medians): normal ±{normal:.2g}°, roughness within a factor {factor:.2g}"
+    if undetermined >= 1:
+        text += (f"; the photographs leave the roughness undetermined (beyond a factor "
+                 f"{np.exp(UNDETERMINED_LOG_ALPHA):.2f}) on {undetermined:.0f} % of the texels "
+                 "— see alpha_log_std.png")
+    return text
