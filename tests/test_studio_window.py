@@ -97,6 +97,7 @@ def test_the_model_picker_shows_the_loaded_model_and_offers_the_rigs_own(window,
     window.panels[Step.RIG].select_rig("kang2018")
     assert window.state.model is None  # unloaded: made for mini
     assert p.model_combo.currentData() == "kang2018-32"  # a model made for the new rig
+    qtbot.waitUntil(p.load_button.isEnabled, timeout=20_000)  # disabled while a load runs
     p.load_button.click()
     qtbot.waitUntil(lambda: window.state.model is not None, timeout=60_000)
     assert window.state.model.rig_name == "kang2018" and p.model_combo.currentData() == "kang2018-32"
