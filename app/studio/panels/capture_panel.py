@@ -546,10 +546,9 @@ class CapturePanel(Panel):
         self._paint_preview()
         self.histogram.set_frame(frame, full, full * CLIP_FRACTION, noise_floor_counts(self.camera))
         self.histogram_label.setText(self.histogram.summary())
-        advice = (" — shorten the exposure" if sat > 5
+        # a metered frame needs no advice: the capture brackets around its own metering
+        advice = ("" if metered else " — shorten the exposure" if sat > 5
                   else " — lengthen the exposure" if frame.max() < 400 else "")
-        if metered:
-            advice = ""  # the metering chose it; the capture brackets around its own metering
         ms = self.exposure_ms.value() if exposure_s is None else exposure_s * 1000
         how = ("metered as the capture meters" if metered else "capture meters its own exposure"
                if self.auto_exposure.isChecked() else "the set exposure")

@@ -242,8 +242,7 @@ class PatternsPanel(Panel):
     def _browse(self) -> None:
         folder = QFileDialog.getExistingDirectory(self, "Model folder")
         if folder:
-            self.model_combo.addItem(Path(folder).name, folder)
-            self.model_combo.setCurrentIndex(self.model_combo.count() - 1)
+            self._choose(folder, Path(folder).name)
 
     # -- load --------------------------------------------------------------------------
     def load(self, name: str, remembered: bool = False) -> None:
@@ -278,10 +277,10 @@ class PatternsPanel(Panel):
             return
         self.baseline = baseline
         self.state.set_model(model)
-        shipped = model_name(model) in SHIPPED
-        self._choose(model_name(model) if shipped else str(model.path), model_name(model))  # what is loaded
-        self.ctx.settings.set("model", str(model.path) if model_name(model) not in SHIPPED
-                              else model_name(model))
+        name = model_name(model)
+        key = name if name in SHIPPED else str(model.path)  # how the picker and the settings name it
+        self._choose(key, name)  # the picker shows what is loaded
+        self.ctx.settings.set("model", key)
         metrics = model.sidecar.get("metrics", {}) if hasattr(model, "sidecar") else {}
         val = metrics.get("val_l_auto_uint8")
         self.model_label.setText(
@@ -371,8 +370,7 @@ class PatternsPanel(Panel):
 
     def _trained(self, model_folder: Path) -> None:
         log.info("training done: %s", model_folder)
-        self.model_combo.addItem(Path(model_folder).parent.name, str(model_folder))
-        self.model_combo.setCurrentIndex(self.model_combo.count() - 1)
+        self._choose(str(model_folder), Path(model_folder).parent.name)
         self.load(str(model_folder))
 
     def stop_training(self) -> None:
