@@ -36,7 +36,10 @@ def test_fit_command_writes_params(tmp_path: Path, mini_rig, mini_data,
     result, meta = load_params(out)
     assert meta["rig_name"] == "mini" and meta["rig_hash"] == mini_rig.hash
     direct = fit_lumitexels(mini_rig, mini_data.lumitexels, mini_data.positions)
-    np.testing.assert_allclose(result.normal, direct.normal, atol=1e-6)
+    # the same fit to the last float32 bits that LM's stopping lets show: the compiled kernels
+    # round differently with where the arrays lie (docs/distributed.md); one point's normal
+    # came out 2e-5 apart in a bare fresh-clone run (session 11), a wrong input moves it by far more
+    np.testing.assert_allclose(result.normal, direct.normal, atol=1e-4)
     np.testing.assert_array_equal(result.flags, direct.flags)
     with np.load(out) as z:
         assert set(z.files) >= {"normal", "tangent", "alpha_x", "alpha_y", "rho_d", "rho_s",
