@@ -75,6 +75,8 @@ def studio_window(qtbot, tmp_path):
             w.resize(size)
         w.show()
         qtbot.waitUntil(lambda: w.state.step_state(Step.RIG) == StepState.DONE, timeout=20_000)
+        # the connect marks the rig done before its finish re-enables Connect
+        qtbot.waitUntil(w.panels[Step.RIG].connect_button.isEnabled, timeout=10_000)
         windows.append(w)
         return w
 

@@ -29,6 +29,9 @@ def make_window(qtbot, tmp_path: Path, connect: bool = True):
     w.show()
     if connect:
         qtbot.waitUntil(lambda: w.state.step_state(Step.RIG) == StepState.DONE, timeout=20_000)
+        # the connect marks the rig done before its finish re-enables Connect: a click in
+        # between would be lost
+        qtbot.waitUntil(w.panels[Step.RIG].connect_button.isEnabled, timeout=10_000)
     return w
 
 
