@@ -118,12 +118,14 @@ def test_studio_connects_lights_captures_and_stops_the_process(studio_window, qt
     assert w.state.client.status().leds_on == 1  # the device process lit it
     w.panels[Step.PATTERNS].load("mini-16")
     qtbot.waitUntil(lambda: w.state.model is not None and not w.pool.busy(), timeout=20_000)
+    qtbot.waitUntil(w.panels[Step.PATTERNS].upload_button.isEnabled, timeout=10_000)  # a click on it disabled is lost
     w.panels[Step.PATTERNS].upload_button.click()
     qtbot.waitUntil(lambda: w.state.step_state(Step.PATTERNS) == StepState.DONE, timeout=20_000)
     cap = w.panels[Step.CAPTURE]
     folder = tmp_path / "sessions" / "in-a-process"
     cap.set_session_folder(folder)
     cap.binning.setValue(8)
+    qtbot.waitUntil(cap.start_button.isEnabled, timeout=10_000)  # a click on it disabled is lost
     cap.start_button.click()
     qtbot.waitUntil(lambda: w.state.step_state(Step.CAPTURE) == StepState.DONE, timeout=120_000)
     session = Session.open(folder)
