@@ -118,7 +118,7 @@ def test_studio_connects_lights_captures_and_stops_the_process(studio_window, qt
     assert w.state.client.status().leds_on == 1  # the device process lit it
     w.panels[Step.PATTERNS].load("mini-16")
     qtbot.waitUntil(lambda: w.state.model is not None and not w.pool.busy(), timeout=20_000)
-    qtbot.waitUntil(w.panels[Step.PATTERNS].upload_button.isEnabled, timeout=10_000)  # a click on it disabled is lost
+    qtbot.waitUntil(w.panels[Step.PATTERNS].upload_button.isEnabled, timeout=10_000)  # else lost
     w.panels[Step.PATTERNS].upload_button.click()
     qtbot.waitUntil(lambda: w.state.step_state(Step.PATTERNS) == StepState.DONE, timeout=20_000)
     cap = w.panels[Step.CAPTURE]
