@@ -23,9 +23,10 @@ from pipeline.errors import CancelledError, ClusterError
 
 MAP_FIELDS = ("normal", "tangent", "alpha_x", "alpha_y", "rho_d", "rho_s", "residual", "flags", "mask")
 EXACT_FIELDS = ("flags", "mask")
-# seen: 1.5e-7 relative (one float32 ulp in alpha_x of 2 of 36 texels); a texel whose fit
-# ended in another local minimum would be far outside this
-RTOL, ATOL = 1e-5, 1e-6
+# seen: 1.5e-7 relative (one float32 ulp in alpha_x of 2 of 36 texels) and, in a fresh-clone
+# CI run, 1.4e-6 in a tangent component of 0.032 (the LM's next steps carry an ulp along); a
+# texel whose fit ended in another local minimum would be far outside this
+RTOL, ATOL = 1e-4, 1e-5
 CHUNK = 12  # the chunking of plain_maps: 3 chunks of the 36-pixel session
 
 
