@@ -277,3 +277,28 @@ def test_workers_run_below_the_gui_thread_s_priority_and_their_threads_inherit_i
     gui = niceness()
     assert got == [(min(19, gui + WORKER_NICE), min(19, gui + WORKER_NICE))]
     assert niceness() == gui  # the GUI thread keeps its own
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness is Linux's")
+def test_a_reused_pool_thread_stays_at_the_worker_niceness(qtbot, pool):
+    """Qt reuses its pool threads, and Python forgets a foreign thread's thread-locals between
+    runs: a niceness raised again on every job reached 19 after four, where the studio's jobs
+    got ~1.5 % of a core beside any busy process (a self-test of 20 s took over 8 minutes)."""
+    import os
+
+    from app.studio.workers import WORKER_NICE
+
+    def seen(_token):
+        tid = threading.get_native_id()
+        return tid, os.getpriority(os.PRIO_PROCESS, tid)
+
+    pool.pool.setMaxThreadCount(1)  # every job on the same thread
+    got = []
+    for i in range(6):
+        w = Worker(seen, name=f"nice-{i}")
+        w.signals.returned.connect(got.append)
+        with qtbot.waitSignal(w.signals.finished, timeout=10_000):
+            pool.start(w)
+    gui = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    assert len({tid for tid, _ in got}) == 1
+    assert [nice for _, nice in got] == [min(19, gui + WORKER_NICE)] * 6

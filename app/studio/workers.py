@@ -34,18 +34,24 @@ log = logging.getLogger("lumistage.studio.workers")
 # the GUI thread runnable with both cores busy, docs/studio.md). Threads a job starts (the
 # fitter's pool, torch's OpenMP team of that thread) inherit it.
 WORKER_NICE = 5
-_this_thread = threading.local()
+MAX_NICE = 19
 
 
 def lower_this_threads_priority(step: int = WORKER_NICE) -> None:
-    """Raise the calling thread's niceness by ``step``, once per thread (Linux only: elsewhere
-    the process's priority is shared by its threads, and it is left alone)."""
-    if getattr(_this_thread, "lowered", False) or not sys.platform.startswith("linux"):
+    """Run the calling thread ``step`` nicer than the process's main thread (Linux only:
+    elsewhere the process's priority is shared by its threads, and it is left alone).
+
+    The target is absolute, so calling it again on a reused thread changes nothing: Qt reuses
+    its pool threads and Python forgets a foreign thread's thread-locals between runs, so a
+    relative step taken "once per thread" was taken on every job (docs/studio.md)."""
+    if not sys.platform.startswith("linux"):
         return
-    _this_thread.lowered = True
     tid = threading.get_native_id()
     try:
-        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + step)
+        # PRIO_PROCESS with the process id reads the main thread's niceness on Linux
+        target = min(MAX_NICE, os.getpriority(os.PRIO_PROCESS, os.getpid()) + step)
+        if os.getpriority(os.PRIO_PROCESS, tid) < target:  # never back up: that needs a right
+            os.setpriority(os.PRIO_PROCESS, tid, target)
     except OSError as exc:  # e.g. a sandbox without the right: the job still runs
         log.debug("worker thread priority unchanged: %s", exc)
 
