@@ -277,3 +277,27 @@ def test_manifest_rewrites_encode_each_image_record_once(monkeypatch) -> None:
     assert json.loads(text) == doc
     encoded_records = [c for c in calls if isinstance(c, dict) and "sha256" in c]
     assert [r["index"] for r in encoded_records] == [3, 50]  # only the new and the changed record
+
+
+def test_highlights_saturated_at_the_shortest_exposure_are_reported(tmp_path, mini_rig, sample, rigged):
+    """A bracket that cannot go short enough leaves pixels saturated in every frame: each image
+    and the end of the capture say so, with what to do; a capture that clips nothing does not."""
+    from pipeline.acquisition.capture import CaptureOptions
+    from pipeline.acquisition.clipping import clipped_note
+    from pipeline.acquisition.hdr import BracketSettings
+
+    fine = list(run_capture(_new_session(tmp_path / "fine", mini_rig, rigged.camera, sample),
+                            rigged.camera, rigged.client))
+    assert fine[-1].message == f"session complete: {tmp_path / 'fine'}"
+    assert clipped_note(Session.open(tmp_path / "fine")) is None
+    one_long_frame = BracketSettings(base_exposure_s=0.5, min_frames=1, max_frames=1)
+    events = list(run_capture(_new_session(tmp_path / "clipped", mini_rig, rigged.camera, sample),
+                              rigged.camera, rigged.client, bracket=one_long_frame,
+                              options=CaptureOptions(meter="once")))
+    images = [e for e in events if e.stage == "image"]
+    assert len(images) == 8 and all("sample pixels saturated even at 500 ms" in e.message for e in images)
+    done = events[-1]
+    assert done.stage == "done" and "highlights clipped: 8 of 8 images" in done.message
+    assert "stop the lens down" in done.message and "one PWM period" not in done.message
+    records = Session.open(tmp_path / "clipped").records()
+    assert all(r.saturated_pixels > 0 for r in records.values())

@@ -28,6 +28,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from pipeline.acquisition.camera import Camera
+from pipeline.acquisition.clipping import clipped_note
 from pipeline.acquisition.hdr import (
     DARK,
     SATURATED,
@@ -360,8 +361,10 @@ def run_capture(session: Session, camera: Camera, controller: LedController, *,
                                          camera.gain, hdr.count(SATURATED, valid), hdr.count(DARK, valid))
                 except OSError as exc:
                     raise _write_failure(exc, session, index) from None
-                yield CaptureEvent(len(session.completed()), total,
-                                   f"image {index + 1}/{total}: {len(times)} exposures", "image", index)
+                lost = hdr.count(SATURATED, valid)
+                clipped = f", {lost:,} sample pixels saturated even at {min(times) * 1e3:.3g} ms" * bool(lost)
+                message = f"image {index + 1}/{total}: {len(times)} exposures{clipped}"
+                yield CaptureEvent(len(session.completed()), total, message, "image", index)
             yield from _capture_validation(session, camera, display, token, valid, scale, period, darks, flat)
         except DeviceError as exc:
             _safe_all_off(controller)
@@ -373,6 +376,8 @@ def run_capture(session: Session, camera: Camera, controller: LedController, *,
             raise
         _safe_all_off(controller)
         session.mark_complete()
-        yield CaptureEvent(total, total, f"session complete: {session.folder}", "done")
+        note = clipped_note(session)
+        done = f"session complete: {session.folder}" + (f"; {note}" if note else "")
+        yield CaptureEvent(total, total, done, "done")
     finally:
         session.release_lock()

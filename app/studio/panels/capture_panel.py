@@ -727,8 +727,14 @@ class CapturePanel(Panel):
             self.state.set_device_patterns(patterns if len(patterns) <= client.device_info.slots else None)
 
     def _done(self, folder) -> None:
+        from pipeline.acquisition.clipping import clipped_note
+
         log.info("capture complete: %s", folder)
-        self.mark(StepState.DONE, f"{self.session.num_images} photographs")
+        note = clipped_note(self.session)  # the full sentence is the progress line's already
+        if note:
+            log.warning("%s: %s", folder, note)
+        clipped = " — highlights clipped: see the capture's last line" if note else ""
+        self.mark(StepState.DONE, f"{self.session.num_images} photographs{clipped}")
         self._move_name_on(Path(folder))
 
     def _cancelled(self) -> None:

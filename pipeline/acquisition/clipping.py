@@ -1,0 +1,36 @@
+"""What a session lost to highlights saturated even at the shortest exposure of their bracket.
+
+HDR bracketing ends at one PWM period (a shorter frame would see the PWM's phase, not the
+pattern), so a bright enough sample still clips there. Those measurements are left out of
+the refinement and the decoder sees them clipped; they are often the highlight's own, the
+ones that pin a sharp lobe's width (docs/acquisition.md, "Clipped highlights"). The remedy is
+optical, before capture: less light per exposure (stop the lens down, lower the gain)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.acquisition.session import Session
+
+
+def clipped_note(session: Session) -> str | None:
+    """One sentence on the session's images with sample pixels saturated at every exposure of
+    their bracket and what to do about it; None when no image has any."""
+    records = session.records()
+    clipped = {i: r for i, r in records.items() if r.saturated_pixels > 0}
+    if not clipped:
+        return None
+    _, valid = session.pixel_positions()
+    sample_pixels = max(1, int(np.count_nonzero(valid)))
+    worst = max(r.saturated_pixels for r in clipped.values())
+    shortest = min(min(r.exposures_s) for r in clipped.values())
+    timing = session.manifest.get("timing") or {}
+    pwm_hz = timing.get("pwm_hz")
+    floor = ""
+    if pwm_hz and timing.get("exposures") == "whole PWM periods" and shortest * pwm_hz < 1.5:
+        floor = ", one PWM period: the shortest a synchronised exposure can be"
+    return (f"highlights clipped: {len(clipped)} of {len(records)} images have sample pixels saturated "
+            f"even at their shortest exposure (up to {worst:,} pixels, {100 * worst / sample_pixels:.0f} % "
+            f"of the sample; shortest {shortest * 1e3:.3g} ms{floor}). Those measurements are left out "
+            "of the fit and the decoder sees them clipped: stop the lens down or lower the camera gain, "
+            "and capture again")
