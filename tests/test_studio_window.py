@@ -298,3 +298,32 @@ def test_quitting_during_a_capture_waits_for_it_and_frees_the_session(qtbot, tmp
     session = Session.open(folder)
     assert 1 <= len(session.completed()) < 16
     assert not (folder / ".lock").exists() and not any(folder.glob("*.lock"))
+
+
+def test_a_capture_with_clipped_highlights_says_so_in_the_capture_step(window, tmp_path, mini_rig):
+    """A session whose pixels stayed saturated at every exposure finishes DONE, with a step note
+    that points at the capture's last line (which says what was clipped and what to do)."""
+    from pipeline.acquisition.capture import CaptureOptions, run_capture
+    from pipeline.acquisition.hdr import BracketSettings
+    from pipeline.acquisition.samples import builtin_sample
+    from pipeline.acquisition.session import Session
+    from pipeline.acquisition.virtual_camera import VirtualCamera
+    from pipeline.device import LedControllerClient, start_virtual_controller
+
+    sample = builtin_sample("brushed-metal", 32)
+    patterns = np.full((2, mini_rig.num_leds), 255, np.uint8)
+    handle = start_virtual_controller(mini_rig)
+    with handle, LedControllerClient.open(handle.url) as client:
+        camera = VirtualCamera(mini_rig, sample, handle.controller.led_state, binning=8)
+        session = Session.create(tmp_path / "clipped", rig=mini_rig, kind="patterns",
+                                 camera=camera.describe(), camera_model=camera.model, patterns=patterns,
+                                 model={"name": "test", "sha256": "0" * 64})
+        for _ in run_capture(session, camera, client, options=CaptureOptions(meter="once"),
+                             bracket=BracketSettings(base_exposure_s=0.5, min_frames=1, max_frames=1)):
+            pass
+    cap = window.panels[Step.CAPTURE]
+    cap.session = Session.open(tmp_path / "clipped")
+    cap._done(tmp_path / "clipped")
+    state, note = window.state.steps[Step.CAPTURE]
+    assert state == StepState.DONE
+    assert note == "2 photographs — highlights clipped: see the capture's last line"
