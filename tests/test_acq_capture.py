@@ -289,7 +289,7 @@ def test_highlights_saturated_at_the_shortest_exposure_are_reported(tmp_path, mi
     fine = list(run_capture(_new_session(tmp_path / "fine", mini_rig, rigged.camera, sample),
                             rigged.camera, rigged.client))
     assert fine[-1].message == f"session complete: {tmp_path / 'fine'}"
-    assert clipped_note(Session.open(tmp_path / "fine")) is None
+    assert clipped_note(Session.open(tmp_path / "fine"), 1) is None
     one_long_frame = BracketSettings(base_exposure_s=0.5, min_frames=1, max_frames=1)
     events = list(run_capture(_new_session(tmp_path / "clipped", mini_rig, rigged.camera, sample),
                               rigged.camera, rigged.client, bracket=one_long_frame,

@@ -357,13 +357,14 @@ def run_capture(session: Session, camera: Camera, controller: LedController, *,
                     hdr = merge_bracket(frames, times, settings.saturation_counts,
                                         settings.noise_floor_counts, dark)
                     radiance = hdr.radiance if flat is None else hdr.radiance / flat
+                    lost = hdr.count(SATURATED, valid)
                     session.record_image(index, radiance * np.float32(scale), hdr.flags, hdr.exposures_s,
-                                         camera.gain, hdr.count(SATURATED, valid), hdr.count(DARK, valid))
+                                         camera.gain, lost, hdr.count(DARK, valid))
                 except OSError as exc:
                     raise _write_failure(exc, session, index) from None
-                lost = hdr.count(SATURATED, valid)
-                clipped = f", {lost:,} sample pixels saturated even at {min(times) * 1e3:.3g} ms" * bool(lost)
-                message = f"image {index + 1}/{total}: {len(times)} exposures{clipped}"
+                message = f"image {index + 1}/{total}: {len(times)} exposures"
+                if lost:
+                    message += f", {lost:,} sample pixels saturated even at {min(times) * 1e3:.3g} ms"
                 yield CaptureEvent(len(session.completed()), total, message, "image", index)
             yield from _capture_validation(session, camera, display, token, valid, scale, period, darks, flat)
         except DeviceError as exc:
@@ -376,7 +377,7 @@ def run_capture(session: Session, camera: Camera, controller: LedController, *,
             raise
         _safe_all_off(controller)
         session.mark_complete()
-        note = clipped_note(session)
+        note = clipped_note(session, int(np.count_nonzero(valid)))
         done = f"session complete: {session.folder}" + (f"; {note}" if note else "")
         yield CaptureEvent(total, total, done, "done")
     finally:

@@ -727,14 +727,16 @@ class CapturePanel(Panel):
             self.state.set_device_patterns(patterns if len(patterns) <= client.device_info.slots else None)
 
     def _done(self, folder) -> None:
-        from pipeline.acquisition.clipping import clipped_note
+        from pipeline.acquisition.clipping import clipped_records
 
         log.info("capture complete: %s", folder)
-        note = clipped_note(self.session)  # the full sentence is the progress line's already
-        if note:
-            log.warning("%s: %s", folder, note)
-        clipped = " — highlights clipped: see the capture's last line" if note else ""
-        self.mark(StepState.DONE, f"{self.session.num_images} photographs{clipped}")
+        # the capture's last line, already shown, says what was clipped and what to do
+        clipped = clipped_records(self.session)
+        if clipped:
+            log.warning("%s: highlights clipped in %d of %d images", folder, len(clipped),
+                        self.session.num_images)
+        note = " — highlights clipped: see the capture's last line" if clipped else ""
+        self.mark(StepState.DONE, f"{self.session.num_images} photographs{note}")
         self._move_name_on(Path(folder))
 
     def _cancelled(self) -> None:
