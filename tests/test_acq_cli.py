@@ -74,3 +74,23 @@ def test_killed_capture_resumes_without_redoing_images(tmp_path):
     assert all(after[k] == v for k, v in before.items())
     stack = final.image_stack()
     assert stack.shape[0] == 16 and np.isfinite(stack).all()
+
+
+def test_capture_cli_f_number_is_a_stop_of_the_virtual_lens_kept_by_resume(tmp_path, capsys):
+    out = tmp_path / "s"
+    base = ["capture", "--model", "mini-16", "--binning", "8", "--sample-resolution", "32"]
+    assert main([*base, "--f-number", "8", "--out", str(out)]) == 0
+    session = Session.open(out)
+    assert session.manifest["aperture"] == {"f_number": 8.0, "mode": "fixed"}
+    assert session.manifest["camera"]["f_number"] == 8.0
+    capsys.readouterr()
+    assert main(["capture", "--resume", "--f-number", "11", "--out", str(out)]) == 1
+    assert "records its lens stop (f/8); --resume keeps it" in capsys.readouterr().err
+    assert main([*base, "--f-number", "f/6", "--out", str(tmp_path / "t")]) == 1
+    assert "--f-number 'f/6': expected auto or one of the lens' stops 4, 5.6, 8" in capsys.readouterr().err
+    assert main([*base, "--f-number", "5.6", "--camera", "opencv:0", "--out", str(tmp_path / "u")]) == 1
+    assert "--f-number: the program sets the lens stop of a virtual camera only" in capsys.readouterr().err
+    assert not (tmp_path / "t").exists() and not (tmp_path / "u").exists()
+    assert main([*base, "--out", str(tmp_path / "v")]) == 0  # auto: mini-16 clips nothing wide open
+    assert Session.open(tmp_path / "v").manifest["aperture"]["f_number"] == 4.0
+    assert "aperture f/4: no pattern saturates a sample pixel" in capsys.readouterr().out

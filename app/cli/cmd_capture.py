@@ -64,6 +64,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="flat field to divide every image by (lumistage calibrate flat-field)")
     g.add_argument("--meter", choices=("per-pattern", "once"), default="per-pattern",
                    help="meter every pattern (default), or once on the first")
+    g.add_argument("--f-number", default="auto", metavar="auto|N",
+                   help="virtual camera: the lens stop (f/4 to f/32 in full stops); auto (default) starts "
+                   "wide open and stops down until no pattern clips at the shortest exposure")
     g.add_argument("--sensor-effects", action="store_true",
                    help="virtual camera: black level, dark current, fixed-pattern noise, vignetting")
     p.set_defaults(func=run)
@@ -109,6 +112,9 @@ def run(args: argparse.Namespace) -> int:
     if spec.kind == "virtual":
         options = {"true_response": args.virtual_response, "true_color_matrix": crosstalk,
                    "effects": _effects(args.sensor_effects)}
+        f_number = _f_number(args.f_number)
+        if f_number is not None:
+            options["f_number"] = f_number
         if args.resume:  # the virtual camera keeps the response it was created with
             recorded = session.manifest["camera"]
             options = {"true_response": recorded.get("true_response", 1.0),
@@ -162,6 +168,7 @@ def _check_options(args: argparse.Namespace) -> None:
     from pipeline.errors import LumistageError
 
     _positive("--gain", args.gain)
+    _f_number(args.f_number)
     _positive("--exposure", args.exposure)
     _positive("--virtual-response", args.virtual_response)
     _positive("--fixed-exposure", args.fixed_exposure)
@@ -217,6 +224,9 @@ def _check_camera_options(args: argparse.Namespace, kind: str) -> None:
 
     given = {"--gentl": args.gentl, "--fixed-exposure": args.fixed_exposure,
              "--black-level": args.black_level, "--camera-size": args.camera_size}
+    if _f_number(args.f_number) is not None and kind != "virtual":
+        raise LumistageError(f"--f-number: the program sets the lens stop of a virtual camera only, not "
+                             f"{kind}; set the lens by hand")
     for name in (*GENICAM_ONLY, "--camera-size"):
         allowed = ("genicam", "opencv") if name == "--camera-size" else ("genicam",)
         if given[name] is not None and kind not in allowed:
@@ -257,6 +267,10 @@ def _check_resume_options(args: argparse.Namespace, session) -> None:  # type: i
                              "keeps it, so leave out --exposure and --ratio")
     if args.ratio is not None and args.exposure is None:
         raise LumistageError(RATIO_ALONE)
+    stop = session.manifest.get("aperture")
+    if stop and args.f_number != "auto":
+        raise LumistageError(f"--f-number: session {session.folder} records its lens stop "
+                             f"(f/{stop['f_number']:g}); --resume keeps it, so leave out --f-number")
 
 
 def _crosstalk(text: str | None):  # type: ignore[no-untyped-def]
@@ -307,4 +321,22 @@ def _capture_options(args: argparse.Namespace) -> Any:
     from pipeline.exr import read_exr
 
     flat = None if not args.flat_field else read_exr(args.flat_field)
-    return CaptureOptions(dark_frames=not args.no_dark_frames, flat_field=flat, meter=args.meter)
+    return CaptureOptions(dark_frames=not args.no_dark_frames, flat_field=flat, meter=args.meter,
+                          aperture="auto" if _f_number(args.f_number) is None else "fixed")
+
+
+def _f_number(text: str) -> float | None:
+    """--f-number: None for auto, else one of the virtual lens' stops."""
+    from pipeline.acquisition.virtual_camera import F_STOPS
+    from pipeline.errors import LumistageError
+
+    if text == "auto":
+        return None
+    try:
+        value = float(text.removeprefix("f/"))
+    except ValueError:
+        value = float("nan")
+    if value not in F_STOPS:
+        raise LumistageError(f"--f-number {text!r}: expected auto or one of the lens' stops "
+                             f"{', '.join(f'{f:g}' for f in F_STOPS)}")
+    return value

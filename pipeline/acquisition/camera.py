@@ -4,7 +4,9 @@ A camera delivers raw sensor counts on a 12-bit scale (0 .. 4095) as float32 (H,
 linear in scene radiance except where the backend says otherwise. ``counts_per_unit_s``
 is the radiometric factor: counts per second of exposure per unit of lumitexel radiance
 at the current gain, so ``counts / (exposure_s * counts_per_unit_s)`` is in lumitexel
-units. Backends raise ``DeviceError`` on a timeout or a lost camera. This module holds only the
+units. Backends raise ``DeviceError`` on a timeout or a lost camera. A camera whose lens
+aperture the program can set (the virtual camera; a motorised iris) also implements
+``ApertureControl``; its ``counts_per_unit_s`` follows the stop. This module holds only the
 interface: the backends import it, never the other way round.
 """
 
@@ -35,3 +37,14 @@ class Camera(Protocol):
 
     def close(self) -> None: ...
 
+
+
+@runtime_checkable
+class ApertureControl(Protocol):
+    """A lens aperture the capture may stop down (``pipeline.acquisition.aperture``)."""
+
+    f_number: float
+    f_numbers: tuple[float, ...]  # the lens' stops, widest first
+
+    def set_f_number(self, f_number: float) -> None:
+        """Set the stop (one of ``f_numbers``); ``counts_per_unit_s`` changes with it."""

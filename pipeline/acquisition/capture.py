@@ -11,7 +11,9 @@ Timing and radiometry (docs/acquisition.md): after each pattern change the captu
 the controller's settle time, every exposure is a whole number of PWM periods, each
 pattern is metered on its own (``meter="per-pattern"``), a dark frame (LEDs off) is taken
 once per exposure time and subtracted before the HDR merge, and a flat-field map divides
-the result. The choices are recorded in the manifest, so a resume keeps them.
+the result. Before the first image of a pattern session, a camera whose aperture the program
+sets is stopped down until no pattern clips at the shortest exposure (``aperture``). The
+choices are recorded in the manifest, so a resume keeps them.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from pipeline.acquisition.aperture import choose_aperture, has_aperture, restore_aperture
 from pipeline.acquisition.camera import Camera
 from pipeline.acquisition.clipping import clipped_note
 from pipeline.acquisition.hdr import (
@@ -57,7 +60,7 @@ class CaptureEvent:
     done: int
     total: int
     message: str
-    stage: str = "image"  # "verify" | "upload" | "meter" | "image" | "validation" | "done"
+    stage: str = "image"  # "verify" | "upload" | "aperture" | "meter" | "image" | "validation" | "done"
     index: int | None = None
 
 
@@ -168,10 +171,13 @@ class CaptureOptions:
     meter: str = "per-pattern"  # or "once" (the first pattern's exposure for all)
     meter_range: float = 64.0  # a pattern's exposure at most this times the first one's
     max_frames: int | None = None  # a new session's bracket: at most this many frames (1: no HDR)
+    aperture: str = "auto"  # or "fixed": keep the camera's stop (a camera without aperture control: fixed)
 
     def validate(self) -> None:
         if self.meter not in ("per-pattern", "once"):
             raise LumistageError(f"metering must be 'per-pattern' or 'once', got {self.meter!r}")
+        if self.aperture not in ("auto", "fixed"):
+            raise LumistageError(f"aperture must be 'auto' or 'fixed', got {self.aperture!r}")
         if self.dark_average < 1 or not self.meter_range >= 1:
             raise LumistageError("dark_average must be >= 1 and meter_range >= 1")
 
@@ -271,6 +277,24 @@ def _capture_validation(session: Session, camera: Camera, display: _Display, tok
                            f"{len(times)} exposures", "validation", index)
 
 
+def _set_aperture(session: Session, camera: Camera, display: _Display, options: CaptureOptions,
+                  bracket: BracketSettings | None, valid: np.ndarray, period: float | None) -> str | None:
+    """The lens stop of the session: chosen before its first image (auto, patterns only: one LED
+    of an OLAT session is far dimmer), recorded, and restored on every resume."""
+    recorded = session.manifest.get("aperture")
+    if recorded is not None or not has_aperture(camera):
+        restore_aperture(camera, recorded)
+        return None
+    lens: Any = camera
+    if options.aperture == "auto" and session.kind == "patterns" and not session.completed():
+        saturation = (bracket or BracketSettings(base_exposure_s=1.0)).saturation_counts
+        choice = choose_aperture(camera, display.show, range(session.num_images), valid, period, saturation)
+        session.set_entry("aperture", choice.record())
+        return choice.message()
+    session.set_entry("aperture", {"f_number": float(lens.f_number), "mode": "fixed"})
+    return None
+
+
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)  # no space left, or the user's quota used up
 
 
@@ -323,6 +347,9 @@ def run_capture(session: Session, camera: Camera, controller: LedController, *,
             if session.kind == "patterns" and session.missing():
                 yield CaptureEvent(len(session.completed()), total, f"uploading {total} patterns", "upload")
                 display.upload(0)
+            message = _set_aperture(session, camera, display, options, bracket, valid, period)
+            if message:
+                yield CaptureEvent(len(session.completed()), total, message, "aperture")
             if session.manifest.get("exposure") is None:
                 meter_index = 0 if session.kind == "patterns" else _olat_meter_led(session)
                 display.show(meter_index)

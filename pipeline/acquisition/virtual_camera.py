@@ -6,7 +6,9 @@ image under any LED state I is then ``rho_d,ch (Md I) + rho_s,ch (Ms I)`` per ch
 Each pixel shows the sample texel its centre ray hits (nearest texel); rays that miss the
 sample's extent see black. The sensor model: electrons = radiance x exposure x
 ``electrons_per_unit_s`` (Poisson shot noise), plus Gaussian read noise, times the
-gain-dependent conversion factor, rounded and clipped to 12 bits. Optional realism
+gain-dependent conversion factor, rounded and clipped to 12 bits. The lens has an aperture
+the capture may set (``F_STOPS``): each full stop down halves the light, and
+``counts_per_unit_s`` with it. Optional realism
 (``pipeline.acquisition.sensor_model``): the LEDs' PWM and settle time integrated over each
 row's exposure window (``led_timing`` with ``led_timeline``), and a black level, dark
 current, fixed-pattern noise and vignetting (``effects``).
@@ -41,6 +43,17 @@ from pipeline.maps.svbrdf import SvbrdfMaps
 from pipeline.physics.rig import Rig
 
 BASIS_BUDGET_BYTES = 1 << 31
+# The lens' marked full stops, widest first; ``electrons_per_unit_s`` is the light at the widest.
+# Marked numbers are rounded (f/5.6 is 4·√2 = 5.66): stop k down passes exactly 2^-k of it.
+F_STOPS = (4.0, 5.6, 8.0, 11.0, 16.0, 22.0, 32.0)
+
+
+def stop_transmission(f_number: float) -> float:
+    """The light the lens passes at ``f_number`` (one of ``F_STOPS``), relative to the widest stop."""
+    if f_number not in F_STOPS:
+        marks = ", ".join(f"f/{f:g}" for f in F_STOPS)
+        raise LumistageError(f"the virtual camera's lens has no stop f/{f_number:g}; it has {marks}")
+    return 2.0 ** -F_STOPS.index(f_number)
 
 
 @dataclass(frozen=True)
@@ -88,7 +101,7 @@ class VirtualCamera:
                  realtime: bool = False, effects: SensorEffects | None = None,
                  led_timing: LedTiming | None = None,
                  led_timeline: Callable[[], tuple[np.ndarray, np.ndarray, float]] | None = None,
-                 line_time_s: float = 10e-6, sensor_id: int = 0) -> None:
+                 line_time_s: float = 10e-6, sensor_id: int = 0, f_number: float = F_STOPS[0]) -> None:
         import torch
 
         from pipeline.physics.lumitexel import RigTensors, lumitexel_terms
@@ -110,6 +123,8 @@ class VirtualCamera:
         self.led_state = led_state
         self.noise = noise or SensorNoise()
         self.gain = float(gain)
+        self.f_numbers = F_STOPS
+        self.set_f_number(f_number)
         self.binning = binning
         self.seed = seed
         self.min_exposure_s = 1e-6
@@ -160,9 +175,18 @@ class VirtualCamera:
                 self._md[sl] = md.numpy()
                 self._ms[sl] = ms.numpy()
 
+    def set_f_number(self, f_number: float) -> None:
+        self._transmission = stop_transmission(float(f_number))
+        self.f_number = float(f_number)
+
+    @property
+    def electrons_per_unit_s(self) -> float:
+        """Electrons per second of exposure per lumitexel unit, at the lens' current stop."""
+        return self.noise.electrons_per_unit_s * self._transmission
+
     @property
     def counts_per_unit_s(self) -> float:
-        return self.noise.electrons_per_unit_s * FULL_SCALE / self.noise.full_well_e * self.gain
+        return self.electrons_per_unit_s * FULL_SCALE / self.noise.full_well_e * self.gain
 
     def radiance(self, led_state: np.ndarray | None = None) -> np.ndarray:
         """Noise-free (H, W, 3) lumitexel-unit radiance under an LED state (the current one by default)."""
@@ -224,7 +248,7 @@ class VirtualCamera:
         if self.realtime:  # take as long as a real exposure would
             time.sleep(exposure_s)
         radiance = self._timed_radiance(exposure_s) @ self._mix.T.astype(np.float32) * self._true_response
-        electrons = np.maximum(radiance, 0) * (exposure_s * self.noise.electrons_per_unit_s)
+        electrons = np.maximum(radiance, 0) * (exposure_s * self.electrons_per_unit_s)
         fx = self.effects
         if fx.enabled:  # light falls off towards the corners; each pixel converts it at its own gain
             electrons = electrons * (self._vignetting * self._gain_map)
@@ -239,7 +263,8 @@ class VirtualCamera:
 
     def describe(self) -> dict[str, Any]:
         return {"kind": self.kind, "width": self.width, "height": self.height, "binning": self.binning,
-                "gain": self.gain, "counts_per_unit_s": self.counts_per_unit_s, "seed": self.seed,
+                "gain": self.gain, "f_number": self.f_number, "counts_per_unit_s": self.counts_per_unit_s,
+                "seed": self.seed,
                 "noise": vars(self.noise), "sample": self.sample.metadata.get("sample", ""),
                 "true_color_matrix": self._mix.tolist(), "true_response": self._true_response,
                 "effects": vars(self.effects), "black_level_counts": self.black_level,

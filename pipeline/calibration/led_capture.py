@@ -130,7 +130,7 @@ def calibrate_leds(nominal: Rig, controller: Any, mirror_camera: Callable[[Mirro
     hits, _ = model.intersect_plane(np.zeros(3), np.array([0.0, 0.0, 1.0]))
     pix = patch_camera.pixels  # the pixels that see the patch
     points = hits.reshape(-1, 3)[pix]
-    per_unit_e = patch_camera.noise.electrons_per_unit_s
+    per_unit_e = patch_camera.electrons_per_unit_s
     cam_center = model.center
     todo = [int(k) for k in leds if int(k) not in cal.unresolved]
     for j, led in enumerate(todo):

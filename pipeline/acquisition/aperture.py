@@ -1,0 +1,103 @@
+"""Choosing the lens stop before a pattern capture, so no highlight clips at the shortest exposure.
+
+HDR bracketing ends at one PWM period (a shorter frame would see the PWM's phase), so a
+pattern that saturates sample pixels there loses those measurements for good: they are
+often a sharp highlight's own (docs/acquisition.md, "Clipped highlights"). A camera whose
+aperture the program sets (``ApertureControl``) is stopped down before the first image
+until no pattern saturates a sample pixel at that floor, one full stop at a time from the
+stop it was given. Less light per exposure costs only time: per-pattern metering lengthens
+each pattern's exposures to the same signal. The stop is recorded in the manifest, so a
+resume and the validation photographs use the same one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline.acquisition.camera import ApertureControl, Camera
+from pipeline.acquisition.hdr import whole_periods
+from pipeline.errors import LumistageError
+
+
+@dataclass(frozen=True)
+class ApertureChoice:
+    f_number: float
+    start_f_number: float
+    floor_s: float  # the shortest exposure a bracket may take: what was checked for clipping
+    clipped_images: int  # images still saturating sample pixels at the floor, at ``f_number``
+    clipped_pixels: int  # the most sample pixels one of them saturates there
+
+    def record(self) -> dict[str, Any]:
+        return {"f_number": self.f_number, "mode": "auto", "start_f_number": self.start_f_number,
+                "floor_s": self.floor_s, "clipped_images": self.clipped_images,
+                "clipped_pixels": self.clipped_pixels}
+
+    def message(self) -> str:
+        stops = ""
+        if self.f_number != self.start_f_number:
+            stops = f", stopped down from f/{self.start_f_number:g}"
+        if not self.clipped_images:
+            return (f"aperture f/{self.f_number:g}{stops}: no pattern saturates a sample pixel at "
+                    f"{self.floor_s * 1e3:.3g} ms, the shortest exposure")
+        return (f"aperture f/{self.f_number:g}{stops}, the lens' smallest stop: {self.clipped_images} "
+                f"patterns still saturate up to {self.clipped_pixels:,} sample pixels at "
+                f"{self.floor_s * 1e3:.3g} ms; lower the gain or add a neutral-density filter")
+
+
+def has_aperture(camera: Camera) -> bool:
+    return isinstance(camera, ApertureControl) and len(camera.f_numbers) > 0
+
+
+def floor_exposure(camera: Camera, period_s: float | None) -> float:
+    """The shortest exposure a bracket takes: one PWM period (the camera's shortest without PWM)."""
+    return max(whole_periods(camera.min_exposure_s, period_s), camera.min_exposure_s)
+
+
+def saturated_sample_pixels(frame: np.ndarray, valid: np.ndarray, saturation_counts: float) -> int:
+    """Sample pixels (``valid`` (H, W)) with any channel at or above ``saturation_counts``."""
+    return int(np.count_nonzero(np.any(frame >= saturation_counts, axis=-1) & valid))
+
+
+def choose_aperture(camera: Camera, show: Callable[[int], None], images: Iterable[int], valid: np.ndarray,
+                    period_s: float | None, saturation_counts: float) -> ApertureChoice:
+    """Stop ``camera`` down until no image (``show(i)`` lights it) saturates a sample pixel at the floor.
+
+    Each image is photographed once at the floor exposure; after a stop down only those that
+    still clipped are taken again (less light cannot make another one clip)."""
+    if not has_aperture(camera):
+        raise LumistageError("this camera's aperture cannot be set by the program")
+    lens: Any = camera
+    stops = tuple(float(f) for f in lens.f_numbers)
+    start = float(lens.f_number)
+    if start not in stops:
+        raise LumistageError(f"the camera reports stop f/{start:g}, not one of its stops {stops}")
+    floor = floor_exposure(camera, period_s)
+
+    def clipped(indices: Iterable[int]) -> dict[int, int]:
+        found = {}
+        for i in indices:
+            show(i)
+            n = saturated_sample_pixels(np.asarray(camera.capture(floor)), valid, saturation_counts)
+            if n:
+                found[i] = n
+        return found
+
+    still = clipped(images)
+    k = stops.index(start)
+    while still and k + 1 < len(stops):
+        k += 1
+        lens.set_f_number(stops[k])
+        still = clipped(sorted(still))
+    return ApertureChoice(stops[k], start, floor, len(still), max(still.values(), default=0))
+
+
+def restore_aperture(camera: Camera, recorded: dict[str, Any] | None) -> None:
+    """Set the stop a session recorded (a resume keeps it); nothing for a camera without control."""
+    if recorded is None or not has_aperture(camera):
+        return
+    lens: Any = camera
+    lens.set_f_number(float(recorded["f_number"]))

@@ -1,0 +1,165 @@
+"""The lens stop: the virtual camera's aperture, and capture stopping it down so nothing clips."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.acquisition.aperture import choose_aperture, floor_exposure
+from pipeline.acquisition.capture import CaptureOptions, CaptureToken, run_capture
+from pipeline.acquisition.samples import builtin_sample
+from pipeline.acquisition.session import Session
+from pipeline.acquisition.virtual_camera import F_STOPS, SensorNoise, VirtualCamera
+from pipeline.device import LedControllerClient, start_virtual_controller
+from pipeline.errors import CancelledError, LumistageError
+
+HOT_GAIN = 24.0  # at f/4 the all-on pattern saturates the sample at one PWM period; at f/22 nothing does
+
+
+@pytest.fixture(scope="module")
+def sample():
+    return builtin_sample("glossy-checker", 64)
+
+
+class Rigged:
+    def __init__(self, rig, sample, **camera):
+        self.handle = start_virtual_controller(rig)
+        self.client = LedControllerClient.open(self.handle.url, timeout=0.3, retries=1)
+        self.camera = VirtualCamera(rig, sample, self.handle.controller.led_state, binning=8, **camera)
+
+    def close(self):
+        self.client.close()
+        self.handle.stop()
+
+
+@pytest.fixture
+def rigs(mini_rig, sample):
+    opened = []
+
+    def make(**camera):
+        opened.append(Rigged(mini_rig, sample, **camera))
+        return opened[-1]
+    yield make
+    for r in opened:
+        r.close()
+
+
+def _patterns(rig, n=6, seed=0):
+    rng = np.random.default_rng(seed)
+    p = rng.integers(0, 256, (n, rig.num_leds)).astype(np.uint8)
+    p[0] = 255
+    p[1] = 0
+    p[1, :8] = 40  # a dim pattern: it never clips
+    return p
+
+
+def _session(folder, rig, cam, sample):
+    return Session.create(folder, rig=rig, kind="patterns", camera=cam.describe(), camera_model=cam.model,
+                          patterns=_patterns(rig), model={"name": "test", "sha256": "0" * 64},
+                          ground_truth=sample)
+
+
+def _radiance(folder, index):
+    return Session.open(folder).image(index)
+
+
+def test_each_full_stop_halves_the_light_and_the_units_follow(mini_rig, sample):
+    state = np.full(mini_rig.num_leds, 0.5, np.float32)
+    cam = VirtualCamera(mini_rig, sample, lambda: state, binning=8, noise=SensorNoise(enabled=False))
+    wide = cam.capture(1e-4)
+    wide_units = cam.counts_per_unit_s
+    cam.set_f_number(11.0)  # three stops down
+    assert cam.f_number == 11.0 and cam.describe()["f_number"] == 11.0
+    assert cam.counts_per_unit_s == pytest.approx(wide_units / 8)
+    np.testing.assert_allclose(cam.capture(1e-4), wide / 8, rtol=1e-5, atol=1e-3)
+    with pytest.raises(LumistageError, match=r"no stop f/6.*f/4, f/5\.6, f/8"):
+        cam.set_f_number(6.0)
+    with pytest.raises(LumistageError, match=r"no stop f/2\.8"):
+        VirtualCamera(mini_rig, sample, lambda: state, binning=8, f_number=2.8)
+
+
+def test_a_hot_capture_is_stopped_down_until_nothing_clips_and_keeps_its_units(tmp_path, mini_rig, sample,
+                                                                               rigs):
+    """With a gain that clips the bright patterns at one PWM period, capture stops the lens down
+    before the first image; every image then has all its measurements, in the same lumitexel
+    units as a capture that never needed to (the same sample at gain 1, f/4, fixed)."""
+    hot = rigs(gain=HOT_GAIN)
+    session = _session(tmp_path / "hot", mini_rig, hot.camera, sample)
+    events = list(run_capture(session, hot.camera, hot.client))
+    [aperture] = [e for e in events if e.stage == "aperture"]
+    stop = Session.open(tmp_path / "hot").manifest["aperture"]
+    assert stop["mode"] == "auto" and stop["start_f_number"] == 4.0 and stop["clipped_images"] == 0
+    assert stop["f_number"] > 4.0 and hot.camera.f_number == stop["f_number"]
+    assert f"aperture f/{stop['f_number']:g}, stopped down from f/4" in aperture.message
+    assert stop["floor_s"] == pytest.approx(1 / 4000)
+    records = Session.open(tmp_path / "hot").records()
+    assert all(r.saturated_pixels == 0 for r in records.values())
+    assert "highlights clipped" not in events[-1].message
+
+    plain = rigs()
+    list(run_capture(_session(tmp_path / "plain", mini_rig, plain.camera, sample), plain.camera, plain.client,
+                     options=CaptureOptions(aperture="fixed")))
+    valid = Session.open(tmp_path / "plain").pixel_positions()[1]
+    for index in (0, 2):
+        a, b = _radiance(tmp_path / "hot", index)[valid], _radiance(tmp_path / "plain", index)[valid]
+        lit = b > np.percentile(b, 50)
+        assert np.median(a[lit] / b[lit]) == pytest.approx(1.0, abs=0.02)
+
+
+def test_a_fixed_stop_is_kept_and_the_clipping_reported(tmp_path, mini_rig, sample, rigs):
+    hot = rigs(gain=HOT_GAIN)
+    events = list(run_capture(_session(tmp_path / "s", mini_rig, hot.camera, sample), hot.camera, hot.client,
+                              options=CaptureOptions(aperture="fixed")))
+    assert not [e for e in events if e.stage == "aperture"]
+    assert Session.open(tmp_path / "s").manifest["aperture"] == {"f_number": 4.0, "mode": "fixed"}
+    assert "highlights clipped" in events[-1].message
+
+
+def test_a_resumed_capture_sets_the_recorded_stop_again(tmp_path, mini_rig, sample, rigs):
+    """A new camera opens wide; the resume sets the stop the session began with, so the images
+    taken after it match those taken before (and no second stop-down is searched)."""
+    first = rigs(gain=HOT_GAIN)
+    token = CaptureToken()
+    session = _session(tmp_path / "s", mini_rig, first.camera, sample)
+    with pytest.raises(CancelledError):
+        for ev in run_capture(session, first.camera, first.client, token=token):
+            if ev.stage == "image" and ev.done == 3:
+                token.cancel()
+    stop = Session.open(tmp_path / "s").manifest["aperture"]["f_number"]
+    second = rigs(gain=HOT_GAIN, seed=5)
+    assert second.camera.f_number == F_STOPS[0]
+    events = list(run_capture(Session.open(tmp_path / "s"), second.camera, second.client))
+    assert second.camera.f_number == stop and not [e for e in events if e.stage == "aperture"]
+    done = Session.open(tmp_path / "s")
+    assert done.complete and all(r.saturated_pixels == 0 for r in done.records().values())
+
+
+def test_the_smallest_stop_that_still_clips_says_what_else_to_do(mini_rig, sample):
+    state = np.full(mini_rig.num_leds, 1.0, np.float32)
+    cam = VirtualCamera(mini_rig, sample, lambda: state, binning=8, gain=4000.0)
+    valid = np.ones((cam.height, cam.width), bool)
+    shown = []
+    choice = choose_aperture(cam, shown.append, range(3), valid, 1 / 4000, 0.97 * 4095)
+    assert choice.f_number == F_STOPS[-1] == cam.f_number and choice.clipped_images == 3
+    assert "the lens' smallest stop" in choice.message() and "neutral-density" in choice.message()
+    # each stop re-checks only the images that still clipped: 3 at each of the 7 stops
+    assert shown == [0, 1, 2] * len(F_STOPS)
+    assert floor_exposure(cam, None) == cam.min_exposure_s
+
+
+def test_an_olat_session_keeps_the_stop_it_was_given(tmp_path, mini_rig, sample, rigs):
+    import json
+
+    from pipeline.physics.rig import rig_from_dict
+
+    src = json.loads(json.dumps(mini_rig.source))
+    top = next(b for b in src["boards"] if b["name"] == "top")  # every fourth LED of the top board
+    top.update(columns=top["columns"] // 4, rows=top["rows"] // 4, pitch=[4 * p for p in top["pitch"]])
+    src.update(name="mini-top", boards=[top])
+    olat_rig = rig_from_dict(src, "mini-top")
+    hot = rigs(gain=HOT_GAIN, f_number=8.0)
+    session = Session.create(tmp_path / "o", rig=mini_rig, kind="olat", olat_rig=olat_rig,
+                             camera=hot.camera.describe(), camera_model=hot.camera.model)
+    events = list(run_capture(session, hot.camera, hot.client))
+    assert not [e for e in events if e.stage == "aperture"]
+    assert Session.open(tmp_path / "o").manifest["aperture"] == {"f_number": 8.0, "mode": "fixed"}
