@@ -82,14 +82,15 @@ def test_a_hot_capture_is_stopped_down_until_nothing_clips_and_keeps_its_units(t
                                                                                rigs):
     """With a gain that clips the bright patterns at one PWM period, capture stops the lens down
     before the first image; every image then has all its measurements, in the same lumitexel
-    units as a capture that never needed to (the same sample at gain 1, f/4, fixed)."""
-    hot = rigs(gain=HOT_GAIN)
+    units as a capture that never needed to (the same sample at gain 1, f/4, fixed). The camera
+    was left at f/32 (as the studio keeps its camera between sessions): auto opens it first."""
+    hot = rigs(gain=HOT_GAIN, f_number=32.0)
     session = _session(tmp_path / "hot", mini_rig, hot.camera, sample)
     events = list(run_capture(session, hot.camera, hot.client))
     [aperture] = [e for e in events if e.stage == "aperture"]
     stop = Session.open(tmp_path / "hot").manifest["aperture"]
     assert stop["mode"] == "auto" and stop["start_f_number"] == 4.0 and stop["clipped_images"] == 0
-    assert stop["f_number"] > 4.0 and hot.camera.f_number == stop["f_number"]
+    assert 4.0 < stop["f_number"] < 32.0 and hot.camera.f_number == stop["f_number"]
     assert f"aperture f/{stop['f_number']:g}, stopped down from f/4" in aperture.message
     assert stop["floor_s"] == pytest.approx(1 / 4000)
     records = Session.open(tmp_path / "hot").records()

@@ -145,6 +145,7 @@ def test_the_capture_preview_meters_as_the_capture_does(qtbot, tmp_path):
         cap.preview_button.click()
         qtbot.waitUntil(lambda taken=taken: len(frames) > taken and not w.pool.busy(), timeout=60_000)
         clipped = float(np.mean(frames[-1] >= 4095 * 0.97))
+        assert "ms, f/4: max" in cap.progress.text()  # the virtual camera's lens stop, wide open
         if metered:
             assert "metered as the capture meters" in cap.progress.text()
             assert clipped < 0.05 and frames[-1].max() > 400, (clipped, frames[-1].max())

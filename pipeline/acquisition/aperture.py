@@ -3,10 +3,11 @@
 HDR bracketing ends at one PWM period (a shorter frame would see the PWM's phase), so a
 pattern that saturates sample pixels there loses those measurements for good: they are
 often a sharp highlight's own (docs/acquisition.md, "Clipped highlights"). A camera whose
-aperture the program sets (``ApertureControl``) is stopped down before the first image
-until no pattern saturates a sample pixel at that floor, one full stop at a time from the
-stop it was given. Less light per exposure costs only time: per-pattern metering lengthens
-each pattern's exposures to the same signal. The stop is recorded in the manifest, so a
+aperture the program sets (``ApertureControl``) is opened fully before the first image,
+then stopped down a full stop at a time until no pattern saturates a sample pixel at that
+floor (a camera kept open between sessions, as the studio's is, starts wide open again).
+Less light per exposure costs only time: per-pattern metering lengthens each pattern's
+exposures to the same signal. The stop is recorded in the manifest, so a
 resume and the validation photographs use the same one.
 """
 
@@ -64,7 +65,8 @@ def saturated_sample_pixels(frame: np.ndarray, valid: np.ndarray, saturation_cou
 
 def choose_aperture(camera: Camera, show: Callable[[int], None], images: Iterable[int], valid: np.ndarray,
                     period_s: float | None, saturation_counts: float) -> ApertureChoice:
-    """Stop ``camera`` down until no image (``show(i)`` lights it) saturates a sample pixel at the floor.
+    """Open ``camera`` fully, then stop it down until no image (``show(i)`` lights it) saturates a
+    sample pixel at the floor.
 
     Each image is photographed once at the floor exposure; after a stop down only those that
     still clipped are taken again (less light cannot make another one clip)."""
@@ -72,9 +74,8 @@ def choose_aperture(camera: Camera, show: Callable[[int], None], images: Iterabl
         raise LumistageError("this camera's aperture cannot be set by the program")
     lens: Any = camera
     stops = tuple(float(f) for f in lens.f_numbers)
-    start = float(lens.f_number)
-    if start not in stops:
-        raise LumistageError(f"the camera reports stop f/{start:g}, not one of its stops {stops}")
+    start = stops[0]
+    lens.set_f_number(start)
     floor = floor_exposure(camera, period_s)
 
     def clipped(indices: Iterable[int]) -> dict[int, int]:
@@ -87,7 +88,7 @@ def choose_aperture(camera: Camera, show: Callable[[int], None], images: Iterabl
         return found
 
     still = clipped(images)
-    k = stops.index(start)
+    k = 0
     while still and k + 1 < len(stops):
         k += 1
         lens.set_f_number(stops[k])

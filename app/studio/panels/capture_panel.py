@@ -552,7 +552,9 @@ class CapturePanel(Panel):
         ms = self.exposure_ms.value() if exposure_s is None else exposure_s * 1000
         how = ("metered as the capture meters" if metered else "capture meters its own exposure"
                if self.auto_exposure.isChecked() else "the set exposure")
-        self._say(f"preview at {ms:.3g} ms: max {float(frame.max()):.0f} of 4095 "
+        stop = getattr(self.camera, "f_number", None)  # a lens the capture sets (the virtual camera's)
+        at = f"{ms:.3g} ms" + (f", f/{stop:g}" if stop else "")
+        self._say(f"preview at {at}: max {float(frame.max()):.0f} of 4095 "
                   f"counts, {sat:.1f} % saturated{advice} ({how})")
         if self.state.step_state(Step.CAPTURE) == StepState.NOT_STARTED:
             self.mark(StepState.NOT_STARTED, "preview taken — Start capture")
