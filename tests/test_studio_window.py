@@ -327,3 +327,16 @@ def test_a_capture_with_clipped_highlights_says_so_in_the_capture_step(window, t
     state, note = window.state.steps[Step.CAPTURE]
     assert state == StepState.DONE
     assert note == "2 photographs — highlights clipped: see the capture's last line"
+    # the same capture with a gain that clips at one PWM period, the lens stop left to the capture
+    handle = start_virtual_controller(mini_rig)
+    with handle, LedControllerClient.open(handle.url) as client:
+        camera = VirtualCamera(mini_rig, sample, handle.controller.led_state, binning=8, gain=24.0)
+        session = Session.create(tmp_path / "stopped", rig=mini_rig, kind="patterns",
+                                 camera=camera.describe(), camera_model=camera.model, patterns=patterns,
+                                 model={"name": "test", "sha256": "0" * 64})
+        for _ in run_capture(session, camera, client):
+            pass
+    cap.session = Session.open(tmp_path / "stopped")
+    stop = cap.session.manifest["aperture"]["f_number"]
+    cap._done(tmp_path / "stopped")
+    assert window.state.steps[Step.CAPTURE][1] == f"2 photographs at f/{stop:g}, stopped down"

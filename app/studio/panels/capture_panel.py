@@ -738,6 +738,9 @@ class CapturePanel(Panel):
             log.warning("%s: highlights clipped in %d of %d images", folder, len(clipped),
                         self.session.num_images)
         note = " — highlights clipped: see the capture's last line" if clipped else ""
+        stop = self.session.manifest.get("aperture") or {}  # said when the capture had to stop down
+        if stop.get("mode") == "auto" and stop["f_number"] != stop.get("start_f_number"):
+            note = f" at f/{stop['f_number']:g}, stopped down" + note
         self.mark(StepState.DONE, f"{self.session.num_images} photographs{note}")
         self._move_name_on(Path(folder))
 
