@@ -164,3 +164,17 @@ def test_an_olat_session_keeps_the_stop_it_was_given(tmp_path, mini_rig, sample,
     events = list(run_capture(session, hot.camera, hot.client))
     assert not [e for e in events if e.stage == "aperture"]
     assert Session.open(tmp_path / "o").manifest["aperture"] == {"f_number": 8.0, "mode": "fixed"}
+
+
+def test_a_cancel_during_the_stop_check_leaves_a_session_to_resume(tmp_path, mini_rig, sample, rigs):
+    hot = rigs(gain=HOT_GAIN)
+    token = CaptureToken()
+    session = _session(tmp_path / "s", mini_rig, hot.camera, sample)
+    events = run_capture(session, hot.camera, hot.client, token=token)
+    assert next(events).stage == "upload"
+    token.cancel()  # honoured at the check's first frame
+    with pytest.raises(CancelledError):
+        next(events)
+    assert "aperture" not in Session.open(tmp_path / "s").manifest
+    done = list(run_capture(Session.open(tmp_path / "s"), hot.camera, hot.client))
+    assert [e.stage for e in done].count("aperture") == 1 and Session.open(tmp_path / "s").complete

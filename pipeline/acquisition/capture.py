@@ -278,7 +278,8 @@ def _capture_validation(session: Session, camera: Camera, display: _Display, tok
 
 
 def _set_aperture(session: Session, camera: Camera, display: _Display, options: CaptureOptions,
-                  bracket: BracketSettings | None, valid: np.ndarray, period: float | None) -> str | None:
+                  bracket: BracketSettings | None, valid: np.ndarray, period: float | None,
+                  token: CaptureToken) -> str | None:
     """The lens stop of the session: chosen before its first image (auto, patterns only: one LED
     of an OLAT session is far dimmer), recorded, and restored on every resume."""
     recorded = session.manifest.get("aperture")
@@ -288,7 +289,12 @@ def _set_aperture(session: Session, camera: Camera, display: _Display, options: 
     lens: Any = camera
     if options.aperture == "auto" and session.kind == "patterns" and not session.completed():
         saturation = (bracket or BracketSettings(base_exposure_s=1.0)).saturation_counts
-        choice = choose_aperture(camera, display.show, range(session.num_images), valid, period, saturation)
+
+        def show(index: int) -> None:  # a cancel or pause is honoured between the check's frames too
+            token.checkpoint()
+            display.show(index)
+
+        choice = choose_aperture(camera, show, range(session.num_images), valid, period, saturation)
         session.set_entry("aperture", choice.record())
         return choice.message()
     session.set_entry("aperture", {"f_number": float(lens.f_number), "mode": "fixed"})
@@ -347,7 +353,7 @@ def run_capture(session: Session, camera: Camera, controller: LedController, *,
             if session.kind == "patterns" and session.missing():
                 yield CaptureEvent(len(session.completed()), total, f"uploading {total} patterns", "upload")
                 display.upload(0)
-            message = _set_aperture(session, camera, display, options, bracket, valid, period)
+            message = _set_aperture(session, camera, display, options, bracket, valid, period, token)
             if message:
                 yield CaptureEvent(len(session.completed()), total, message, "aperture")
             if session.manifest.get("exposure") is None:
