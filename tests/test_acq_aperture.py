@@ -178,3 +178,27 @@ def test_a_cancel_during_the_stop_check_leaves_a_session_to_resume(tmp_path, min
     assert "aperture" not in Session.open(tmp_path / "s").manifest
     done = list(run_capture(Session.open(tmp_path / "s"), hot.camera, hot.client))
     assert [e.stage for e in done].count("aperture") == 1 and Session.open(tmp_path / "s").complete
+
+
+@pytest.mark.parametrize("entry, message", [
+    ({"mode": "auto"}, "aperture: {'mode': 'auto'} has no readable f_number"),
+    ({"f_number": 6.0, "mode": "fixed"}, "records its images at f/6, which this camera cannot set")])
+def test_a_resume_with_a_bad_stop_record_says_what_is_wrong_and_keeps_the_images(tmp_path, mini_rig, sample,
+                                                                                  rigs, entry, message):
+    import json
+    import re
+
+    first = rigs(gain=HOT_GAIN)
+    token = CaptureToken()
+    with pytest.raises(CancelledError):
+        for ev in run_capture(_session(tmp_path / "s", mini_rig, first.camera, sample), first.camera,
+                              first.client, token=token):
+            if ev.stage == "image":
+                token.cancel()
+    manifest = tmp_path / "s" / "manifest.json"
+    doc = json.loads(manifest.read_text())
+    doc["aperture"] = entry
+    manifest.write_text(json.dumps(doc))
+    with pytest.raises(LumistageError, match=f"manifest.json.*{re.escape(message)}"):
+        list(run_capture(Session.open(tmp_path / "s"), first.camera, first.client))
+    assert len(Session.open(tmp_path / "s").completed()) == 1

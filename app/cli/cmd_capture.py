@@ -269,8 +269,10 @@ def _check_resume_options(args: argparse.Namespace, session) -> None:  # type: i
         raise LumistageError(RATIO_ALONE)
     stop = session.manifest.get("aperture")
     if stop and args.f_number != "auto":
+        number = stop.get("f_number") if isinstance(stop, dict) else None
+        shown = f"f/{number:g}" if isinstance(number, (int, float)) else repr(stop)
         raise LumistageError(f"--f-number: session {session.folder} records its lens stop "
-                             f"(f/{stop['f_number']:g}); --resume keeps it, so leave out --f-number")
+                             f"({shown}); --resume keeps it, so leave out --f-number")
 
 
 def _crosstalk(text: str | None):  # type: ignore[no-untyped-def]

@@ -21,7 +21,7 @@ import numpy as np
 
 from pipeline.acquisition.camera import ApertureControl, Camera
 from pipeline.acquisition.hdr import whole_periods
-from pipeline.errors import LumistageError
+from pipeline.errors import FileFormatError, LumistageError
 
 
 @dataclass(frozen=True)
@@ -96,9 +96,19 @@ def choose_aperture(camera: Camera, show: Callable[[int], None], images: Iterabl
     return ApertureChoice(stops[k], start, floor, len(still), max(still.values(), default=0))
 
 
-def restore_aperture(camera: Camera, recorded: dict[str, Any] | None) -> None:
-    """Set the stop a session recorded (a resume keeps it); nothing for a camera without control."""
+def restore_aperture(camera: Camera, recorded: Any, where: str) -> None:
+    """Set the stop a session recorded (a resume keeps it); nothing for a camera without control.
+
+    ``where``: the session's manifest, named in the error when the record is unreadable."""
     if recorded is None or not has_aperture(camera):
         return
+    try:
+        f_number = float(recorded["f_number"])
+    except (KeyError, TypeError, ValueError):
+        raise FileFormatError(where, "aperture", f"{recorded!r} has no readable f_number") from None
     lens: Any = camera
-    lens.set_f_number(float(recorded["f_number"]))
+    try:
+        lens.set_f_number(f_number)
+    except LumistageError as exc:
+        raise LumistageError(f"{where} records its images at f/{f_number:g}, which this camera cannot "
+                             f"set: {exc}") from None

@@ -40,7 +40,7 @@ from pipeline.acquisition.hdr import (
     merge_bracket,
     meter_exposure,
 )
-from pipeline.acquisition.session import Session
+from pipeline.acquisition.session import MANIFEST, Session
 from pipeline.acquisition.validation_lights import ValidationLights
 from pipeline.errors import CancelledError, DeviceError, LumistageError
 
@@ -284,7 +284,7 @@ def _set_aperture(session: Session, camera: Camera, display: _Display, options: 
     of an OLAT session is far dimmer), recorded, and restored on every resume."""
     recorded = session.manifest.get("aperture")
     if recorded is not None or not has_aperture(camera):
-        restore_aperture(camera, recorded)
+        restore_aperture(camera, recorded, str(session.folder / MANIFEST))
         return None
     lens: Any = camera
     if options.aperture == "auto" and session.kind == "patterns" and not session.completed():
