@@ -202,3 +202,24 @@ def test_a_resume_with_a_bad_stop_record_says_what_is_wrong_and_keeps_the_images
     with pytest.raises(LumistageError, match=f"manifest.json.*{re.escape(message)}"):
         list(run_capture(Session.open(tmp_path / "s"), first.camera, first.client))
     assert len(Session.open(tmp_path / "s").completed()) == 1
+
+
+def test_a_fixed_bracket_is_checked_at_its_own_shortest_frame(tmp_path, mini_rig, sample, rigs):
+    """A bracket from the user's exposure ends at base / ratio^(frames - 1): the stop is chosen so
+    that nothing clips there, which may be well above the one-period floor."""
+    from pipeline.acquisition.aperture import shortest_bracket_exposure
+    from pipeline.acquisition.hdr import BracketSettings
+
+    hot = rigs(gain=HOT_GAIN)
+    assert shortest_bracket_exposure(hot.camera, 1 / 4000, 0.512, 8.0, 3) == pytest.approx(0.008)
+    assert shortest_bracket_exposure(hot.camera, 1 / 4000, 0.001, 8.0, 3) == pytest.approx(1 / 4000)
+    bracket = BracketSettings(base_exposure_s=0.008, min_frames=1, max_frames=2)  # frames 8 and 1 ms
+    list(run_capture(_session(tmp_path / "s", mini_rig, hot.camera, sample), hot.camera, hot.client,
+                     bracket=bracket, options=CaptureOptions(meter="once")))
+    done = Session.open(tmp_path / "s")
+    stop = done.manifest["aperture"]
+    assert stop["floor_s"] == pytest.approx(0.001)
+    at_the_floor = choose_aperture(hot.camera, lambda i: hot.client.show(i), range(6),
+                                   done.pixel_positions()[1], 1 / 4000, 0.97 * 4095)
+    assert stop["f_number"] > at_the_floor.f_number  # 1 ms takes more light than 0.25 ms
+    assert stop["clipped_images"] == 0 and all(r.saturated_pixels == 0 for r in done.records().values())

@@ -63,10 +63,21 @@ def saturated_sample_pixels(frame: np.ndarray, valid: np.ndarray, saturation_cou
     return int(np.count_nonzero(np.any(frame >= saturation_counts, axis=-1) & valid))
 
 
+def shortest_bracket_exposure(camera: Camera, period_s: float | None, base_s: float | None = None,
+                              ratio: float = 8.0, max_frames: int = 5) -> float:
+    """The shortest frame a bracket takes: the floor, or for a bracket from a fixed ``base_s``
+    (the user's exposure) its last frame, base / ratio^(max_frames - 1), if that is longer."""
+    floor = floor_exposure(camera, period_s)
+    if base_s is None:
+        return floor
+    return max(floor, whole_periods(base_s / ratio ** (max_frames - 1), period_s))
+
+
 def choose_aperture(camera: Camera, show: Callable[[int], None], images: Iterable[int], valid: np.ndarray,
-                    period_s: float | None, saturation_counts: float) -> ApertureChoice:
+                    period_s: float | None, saturation_counts: float,
+                    shortest_s: float | None = None) -> ApertureChoice:
     """Open ``camera`` fully, then stop it down until no image (``show(i)`` lights it) saturates a
-    sample pixel at the floor.
+    sample pixel at ``shortest_s``, the shortest frame its bracket takes (default: the floor).
 
     Each image is photographed once at the floor exposure; after a stop down only those that
     still clipped are taken again (less light cannot make another one clip)."""
@@ -76,7 +87,7 @@ def choose_aperture(camera: Camera, show: Callable[[int], None], images: Iterabl
     stops = tuple(float(f) for f in lens.f_numbers)
     start = stops[0]
     lens.set_f_number(start)
-    floor = floor_exposure(camera, period_s)
+    floor = floor_exposure(camera, period_s) if shortest_s is None else shortest_s
 
     def clipped(indices: Iterable[int]) -> dict[int, int]:
         found = {}
