@@ -293,7 +293,7 @@ def test_highlights_saturated_at_the_shortest_exposure_are_reported(tmp_path, mi
     one_long_frame = BracketSettings(base_exposure_s=0.5, min_frames=1, max_frames=1)
     events = list(run_capture(_new_session(tmp_path / "clipped", mini_rig, rigged.camera, sample),
                               rigged.camera, rigged.client, bracket=one_long_frame,
-                              options=CaptureOptions(meter="once")))
+                              options=CaptureOptions(meter="once", aperture="fixed")))  # auto: f/32
     images = [e for e in events if e.stage == "image"]
     assert len(images) == 8 and all("sample pixels saturated even at 500 ms" in e.message for e in images)
     done = events[-1]

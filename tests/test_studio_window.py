@@ -318,7 +318,7 @@ def test_a_capture_with_clipped_highlights_says_so_in_the_capture_step(window, t
         session = Session.create(tmp_path / "clipped", rig=mini_rig, kind="patterns",
                                  camera=camera.describe(), camera_model=camera.model, patterns=patterns,
                                  model={"name": "test", "sha256": "0" * 64})
-        for _ in run_capture(session, camera, client, options=CaptureOptions(meter="once"),
+        for _ in run_capture(session, camera, client, options=CaptureOptions(meter="once", aperture="fixed"),
                              bracket=BracketSettings(base_exposure_s=0.5, min_frames=1, max_frames=1)):
             pass
     cap = window.panels[Step.CAPTURE]
