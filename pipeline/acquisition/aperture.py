@@ -5,10 +5,10 @@ pattern that saturates sample pixels there loses those measurements for good: th
 often a sharp highlight's own (docs/acquisition.md, "Clipped highlights"). A camera whose
 aperture the program sets (``ApertureControl``) is opened fully before the first image,
 then stopped down a full stop at a time until no pattern saturates a sample pixel at that
-floor (a camera kept open between sessions, as the studio's is, starts wide open again).
-Less light per exposure costs only time: per-pattern metering lengthens each pattern's
-exposures to the same signal. The stop is recorded in the manifest, so a
-resume and the validation photographs use the same one.
+floor, or at the last frame of a bracket from a fixed exposure (a camera kept open between
+sessions, as the studio's is, starts wide open again). Less light per exposure costs only
+time: per-pattern metering lengthens each pattern's exposures to the same signal. The stop
+is recorded in the manifest, so a resume and the validation photographs use the same one.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from pipeline.errors import FileFormatError, LumistageError
 class ApertureChoice:
     f_number: float
     start_f_number: float
-    floor_s: float  # the shortest exposure a bracket may take: what was checked for clipping
+    floor_s: float  # the shortest frame the session's brackets take: what was checked for clipping
     clipped_images: int  # images still saturating sample pixels at the floor, at ``f_number``
     clipped_pixels: int  # the most sample pixels one of them saturates there
 
