@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_acq_capture import Rigged  # the virtual controller and a camera binned 8 on it
 
 from pipeline.acquisition.aperture import choose_aperture, floor_exposure
 from pipeline.acquisition.capture import CaptureOptions, CaptureToken, run_capture
 from pipeline.acquisition.samples import builtin_sample
 from pipeline.acquisition.session import Session
 from pipeline.acquisition.virtual_camera import F_STOPS, SensorNoise, VirtualCamera
-from pipeline.device import LedControllerClient, start_virtual_controller
 from pipeline.errors import CancelledError, LumistageError
 
 HOT_GAIN = 24.0  # at f/4 the all-on pattern saturates the sample at one PWM period; at f/22 nothing does
@@ -19,17 +19,6 @@ HOT_GAIN = 24.0  # at f/4 the all-on pattern saturates the sample at one PWM per
 @pytest.fixture(scope="module")
 def sample():
     return builtin_sample("glossy-checker", 64)
-
-
-class Rigged:
-    def __init__(self, rig, sample, **camera):
-        self.handle = start_virtual_controller(rig)
-        self.client = LedControllerClient.open(self.handle.url, timeout=0.3, retries=1)
-        self.camera = VirtualCamera(rig, sample, self.handle.controller.led_state, binning=8, **camera)
-
-    def close(self):
-        self.client.close()
-        self.handle.stop()
 
 
 @pytest.fixture
@@ -211,8 +200,11 @@ def test_a_fixed_bracket_is_checked_at_its_own_shortest_frame(tmp_path, mini_rig
     from pipeline.acquisition.hdr import BracketSettings
 
     hot = rigs(gain=HOT_GAIN)
-    assert shortest_bracket_exposure(hot.camera, 1 / 4000, 0.512, 8.0, 3) == pytest.approx(0.008)
-    assert shortest_bracket_exposure(hot.camera, 1 / 4000, 0.001, 8.0, 3) == pytest.approx(1 / 4000)
+    long_base, short_base = (BracketSettings(base_exposure_s=s, ratio=8.0, max_frames=3)
+                             for s in (0.512, 0.001))
+    assert shortest_bracket_exposure(hot.camera, 1 / 4000, long_base) == pytest.approx(0.008)
+    assert shortest_bracket_exposure(hot.camera, 1 / 4000, short_base) == pytest.approx(1 / 4000)
+    assert shortest_bracket_exposure(hot.camera, 1 / 4000, long_base, max_frames=2) == pytest.approx(0.064)
     bracket = BracketSettings(base_exposure_s=0.008, min_frames=1, max_frames=2)  # frames 8 and 1 ms
     list(run_capture(_session(tmp_path / "s", mini_rig, hot.camera, sample), hot.camera, hot.client,
                      bracket=bracket, options=CaptureOptions(meter="once")))

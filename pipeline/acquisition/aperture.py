@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.acquisition.camera import ApertureControl, Camera
-from pipeline.acquisition.hdr import whole_periods
+from pipeline.acquisition.hdr import BracketSettings, whole_periods
 from pipeline.errors import FileFormatError, LumistageError
 
 
@@ -63,23 +63,24 @@ def saturated_sample_pixels(frame: np.ndarray, valid: np.ndarray, saturation_cou
     return int(np.count_nonzero(np.any(frame >= saturation_counts, axis=-1) & valid))
 
 
-def shortest_bracket_exposure(camera: Camera, period_s: float | None, base_s: float | None = None,
-                              ratio: float = 8.0, max_frames: int = 5) -> float:
-    """The shortest frame a bracket takes: the floor, or for a bracket from a fixed ``base_s``
-    (the user's exposure) its last frame, base / ratio^(max_frames - 1), if that is longer."""
+def shortest_bracket_exposure(camera: Camera, period_s: float | None, fixed: BracketSettings | None = None,
+                              max_frames: int | None = None) -> float:
+    """The shortest frame a bracket takes: the floor (a metered bracket reaches it), or for a
+    ``fixed`` bracket from the user's exposure its last frame, base / ratio^(frames - 1), if that is
+    longer; ``max_frames`` overrides the bracket's own."""
     floor = floor_exposure(camera, period_s)
-    if base_s is None:
+    if fixed is None:
         return floor
-    return max(floor, whole_periods(base_s / ratio ** (max_frames - 1), period_s))
+    frames = fixed.max_frames if max_frames is None else max_frames
+    return max(floor, whole_periods(fixed.base_exposure_s / fixed.ratio ** (frames - 1), period_s))
 
 
 def choose_aperture(camera: Camera, show: Callable[[int], None], images: Iterable[int], valid: np.ndarray,
-                    period_s: float | None, saturation_counts: float,
-                    shortest_s: float | None = None) -> ApertureChoice:
+                    shortest_s: float, saturation_counts: float) -> ApertureChoice:
     """Open ``camera`` fully, then stop it down until no image (``show(i)`` lights it) saturates a
-    sample pixel at ``shortest_s``, the shortest frame its bracket takes (default: the floor).
+    sample pixel at ``shortest_s``, the shortest frame its bracket takes (``shortest_bracket_exposure``).
 
-    Each image is photographed once at the floor exposure; after a stop down only those that
+    Each image is photographed once at that exposure; after a stop down only those that
     still clipped are taken again (less light cannot make another one clip)."""
     if not has_aperture(camera):
         raise LumistageError("this camera's aperture cannot be set by the program")
@@ -87,13 +88,12 @@ def choose_aperture(camera: Camera, show: Callable[[int], None], images: Iterabl
     stops = tuple(float(f) for f in lens.f_numbers)
     start = stops[0]
     lens.set_f_number(start)
-    floor = floor_exposure(camera, period_s) if shortest_s is None else shortest_s
 
     def clipped(indices: Iterable[int]) -> dict[int, int]:
         found = {}
         for i in indices:
             show(i)
-            n = saturated_sample_pixels(np.asarray(camera.capture(floor)), valid, saturation_counts)
+            n = saturated_sample_pixels(np.asarray(camera.capture(shortest_s)), valid, saturation_counts)
             if n:
                 found[i] = n
         return found
@@ -104,7 +104,7 @@ def choose_aperture(camera: Camera, show: Callable[[int], None], images: Iterabl
         k += 1
         lens.set_f_number(stops[k])
         still = clipped(sorted(still))
-    return ApertureChoice(stops[k], start, floor, len(still), max(still.values(), default=0))
+    return ApertureChoice(stops[k], start, shortest_s, len(still), max(still.values(), default=0))
 
 
 def restore_aperture(camera: Camera, recorded: Any, where: str) -> None:

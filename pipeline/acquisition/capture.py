@@ -294,17 +294,13 @@ def _set_aperture(session: Session, camera: Camera, display: _Display, options: 
     lens: Any = camera
     if options.aperture == "auto" and session.kind == "patterns" and not session.completed():
         saturation = (bracket or BracketSettings(base_exposure_s=1.0)).saturation_counts
-        shortest = shortest_bracket_exposure(camera, period)  # a metered bracket reaches the floor
-        if bracket is not None:  # one from the user's fixed exposure may stop short of it
-            frames = options.max_frames if options.max_frames is not None else bracket.max_frames
-            shortest = shortest_bracket_exposure(camera, period, bracket.base_exposure_s, bracket.ratio,
-                                                 frames)
+        shortest = shortest_bracket_exposure(camera, period, bracket, options.max_frames)
 
         def show(index: int) -> None:  # a cancel or pause is honoured between the check's frames too
             token.checkpoint()
             display.show(index)
 
-        choice = choose_aperture(camera, show, range(session.num_images), valid, period, saturation, shortest)
+        choice = choose_aperture(camera, show, range(session.num_images), valid, shortest, saturation)
         session.set_entry("aperture", choice.record())
         return choice.message()
     session.set_entry("aperture", {"f_number": float(lens.f_number), "mode": "fixed"})
