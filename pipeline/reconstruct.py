@@ -369,8 +369,10 @@ class _Plan:
             h.update(b"no-saturation-mask")
         if self.model is not None:
             h.update(self.model.sha256.encode())
-            # "restarts": chunks refined before the grid restarts existed are not resumed into these
-            h.update(f"refine {self.noise!r} restarts".encode() if self.refine else b"decoded-only")
+            # "restarts", "isotropic-test": chunks refined before the grid restarts or the isotropy
+            # test existed are not resumed into these
+            h.update(f"refine {self.noise!r} restarts isotropic-test".encode() if self.refine
+                     else b"decoded-only")
             if self.decode != "rgb":  # (rgb runs keep the fingerprint they always had)
                 h.update(f"decode {self.decode}".encode())
         return h.hexdigest()

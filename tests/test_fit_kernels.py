@@ -158,22 +158,27 @@ def test_point_geometry_kernel_matches_torch(mini_rig, profiled: bool, dtype: to
         assert torch.allclose(a, b, rtol=rtol, atol=atol * float(b.abs().max())), name
 
 
-@pytest.mark.parametrize("on_bounds", [False, True])
-def test_compiled_lm_takes_the_torch_loops_steps(mini_rig, on_bounds: bool,
+@pytest.mark.parametrize("case", ["free", "on_bounds", "isotropic"])
+def test_compiled_lm_takes_the_torch_loops_steps(mini_rig, case: str,
                                                  monkeypatch: pytest.MonkeyPatch) -> None:
     """Same starts, float64: the per-point compiled loop and the batched torch loop agree
-    (``on_bounds``: roughness starts on the box, so steps that push out are held)."""
+    (``on_bounds``: roughness starts on the box, so steps that push out are held;
+    ``isotropic``: ln αy tied to ln αx and no turn about the normal, LmSettings.isotropic)."""
     data = synthetic_set(mini_rig, 90, seed=8, noise=0.01)
     keep = np.nonzero(data.visible)[0][:60]
     y = torch.as_tensor(data.lumitexels[keep], dtype=torch.float64)
     pos = torch.as_tensor(data.positions[keep], dtype=torch.float64)
     geo = point_geometry(RigTensors.from_rig(mini_rig, dtype=torch.float64), pos)
-    settings = LmSettings()
+    settings = LmSettings(isotropic=case == "isotropic")
     start = ranked_starts(geo, y, settings)[0]
-    if on_bounds:
+    if case == "on_bounds":
         start.log_ax[::2] = math.log(settings.alpha_min)
         start.log_ay[1::2] = math.log(settings.alpha_max)
         start = initial_state(geo, y, start.frame, start.log_ax.exp(), start.log_ay.exp())
+    if case == "isotropic":
+        alpha = torch.exp(0.5 * (start.log_ax + start.log_ay))
+        alpha[::3] = settings.alpha_max  # some on the box's bound as well
+        start = initial_state(geo, y, start.frame, alpha, alpha.clone())
     fields = LmState.__dataclass_fields__
 
     def copy(s: LmState) -> LmState:
@@ -192,6 +197,10 @@ def test_compiled_lm_takes_the_torch_loops_steps(mini_rig, on_bounds: bool,
     angle = torch.rad2deg(torch.arccos(torch.clamp((n_c * n_b).sum(-1), max=1.0)))
     assert float(angle[same_path].max()) < 1e-3
     assert torch.allclose(compiled.log_ax[same_path], batched.log_ax[same_path], atol=1e-5)
+    if case == "isotropic":
+        for fitted in (compiled, batched):
+            assert torch.equal(fitted.log_ax, fitted.log_ay)
+            assert bool((fitted.cost < start.cost).any())
 
 
 @pytest.mark.parametrize("kernels_on", ["1", "0"])

@@ -72,7 +72,8 @@ def test_points_already_at_the_noise_level_do_not_move(mini_rig, problem) -> Non
     _, meas, pos, patterns, start = problem
     before = _measurement_residual(mini_rig, start, meas, patterns, pos)
     noise = float(np.median(before))
-    refined = refine_with_measurements(mini_rig, start, meas, patterns, pos, noise=noise)
+    refined = refine_with_measurements(mini_rig, start, meas, patterns, pos, noise=noise,
+                                       isotropic_test=False)  # (the stop alone)
     still = before <= noise * 0.999
     assert still.sum() >= 10
     np.testing.assert_allclose(refined.alpha_x[still], start.alpha_x[still], rtol=1e-5)
@@ -125,3 +126,42 @@ def test_restarts_find_the_lobe_a_bad_start_misses_and_never_end_worse(mini_rig,
     assert stuck.sum() >= 3, "the bad start must leave some points in the wrong valley"
     solved = r_again[stuck] < 1e-4
     assert solved.sum() >= max(3, stuck.sum() // 2), (r_plain[stuck], r_again[stuck])
+
+
+def test_an_isotropic_lobe_is_kept_isotropic_unless_the_photographs_say_otherwise(mini_rig) -> None:
+    """Glossy points, half isotropic (α 0.1), half brushed (0.25 x 0.05), measured through
+    mini-16's patterns with 1 % noise, from starts with a spurious stretch: the isotropy test
+    (pipeline.fit.refine.ISOTROPIC_TEST_CHI2) makes most isotropic points isotropic, where the
+    plain refinement leaves them stretched, and keeps the brushed points' anisotropy."""
+    from pipeline.physics.lumitexel import RigTensors, render_lumitexels
+
+    data = synthetic_set(mini_rig, 160, seed=21)
+    keep = np.flatnonzero(data.visible)[:96]
+    n = keep.size
+    half = n // 2
+    normal = data.truth["normal"][keep]
+    tangent = data.truth["tangent"][keep]
+    ax = np.where(np.arange(n) < half, 0.1, 0.25)
+    ay = np.where(np.arange(n) < half, 0.1, 0.05)
+    t = lambda v: torch.as_tensor(np.asarray(v, dtype=np.float64))  # noqa: E731
+    lum = render_lumitexels(RigTensors.from_rig(mini_rig, dtype=torch.float64), t(data.positions[keep]),
+                            t(normal), t(tangent), t(np.full(n, 0.3)), t(np.full(n, 0.5)), t(ax), t(ay))
+    patterns = load_model("mini-16", mini_rig).patterns_quantized().cpu().double()
+    gen = torch.Generator().manual_seed(22)
+    clean = (lum @ patterns.t()).unsqueeze(1).expand(-1, 3, -1)
+    meas = (clean * (1 + 0.01 * torch.randn(clean.shape, generator=gen, dtype=torch.float64))).float()
+    start = fit_lumitexels(mini_rig, lum.float().numpy(), data.positions[keep])
+    start.alpha_x = np.clip(ax * 1.4, 0.005, 0.6).astype(np.float32)  # a decoder's stretch
+    start.alpha_y = np.clip(ay * 0.8, 0.005, 0.6).astype(np.float32)
+    start.tangent = tangent.astype(np.float32)
+    args = (mini_rig, start, meas.numpy(), patterns.float(), data.positions[keep])
+    tested = refine_with_measurements(*args, restarts=False, noise=0.0058)
+    plain = refine_with_measurements(*args, restarts=False, isotropic_test=False, noise=0.0058)
+    stretch = lambda fit: np.abs(np.log(fit.alpha_x / fit.alpha_y))  # noqa: E731
+    iso = np.arange(n) < half
+    print("DBG", np.mean(stretch(tested)[~iso] < 1e-6), np.median(stretch(plain)[~iso]), np.median(stretch(tested)[~iso]))
+    assert np.mean(stretch(tested)[iso] < 1e-6) >= 0.7
+    assert np.mean(stretch(plain)[iso] < 1e-6) <= 0.1  # (equal only where it was chosen)
+    assert np.median(stretch(tested)[~iso]) > np.log(3.0)  # the truth's ratio is 5
+    # chosen isotropic only where it fits almost as well: never far worse in measurement space
+    assert np.all(tested.residual <= plain.residual * 1.5 + 1e-4)

@@ -19,7 +19,8 @@ import numpy as np
 from pipeline.fit.kernels import gram_of, njit, normal_equations_of
 
 # indices into the settings vector handed to the kernel
-LO, HI, NZ_MIN, MAX_IT, FTOL, XTOL, LAM0, LAM_MAX, MAX_ROT, MAX_LA, EXACT, TINY = range(12)
+LO, HI, NZ_MIN, MAX_IT, FTOL, XTOL, LAM0, LAM_MAX, MAX_ROT, MAX_LA, EXACT, TINY, ISO = range(13)
+NUM_SETTINGS = 13
 
 
 @njit
@@ -70,6 +71,24 @@ def solve_small(a, rhs, out):  # pragma: no cover
             acc -= m[r, cc] * out[cc]
         d = m[r, r] if m[r, r] != 0.0 else 1e-300
         out[r] = acc / d
+
+
+@njit
+def tie_isotropic(a, rhs):  # pragma: no cover
+    """The damped system ``a δ = rhs`` (7 x 7) for an isotropic lobe, in place: ln αy follows
+    ln αx (their rows and columns summed into αx's, αy's then held; set δ[4] = δ[3] after
+    the solve) and the rotation about the normal, which an isotropic lobe cannot see, is held."""
+    for c in range(7):
+        a[3, c] += a[4, c]
+    for r in range(7):
+        a[r, 3] += a[r, 4]
+    rhs[3] += rhs[4]
+    for held in (2, 4):
+        for c in range(7):
+            a[held, c] = 0.0
+            a[c, held] = 0.0
+        a[held, held] = 1.0
+        rhs[held] = 0.0
 
 
 @njit
@@ -128,10 +147,12 @@ def lm_point(i, wi, h, wo, led_factor, spec_factor, y, pt, s, frame, state, yy):
         state[6] = 1.0
         return
     lam = s[LAM0]
+    iso = s[ISO] > 0
     jtj = np.zeros((7, 7))
     g = np.zeros(7)
     a = np.zeros((7, 7))
     delta = np.zeros(7)
+    rhs = np.zeros(7)
     frame_t = np.empty((3, 3))
     need_jac = True
     for _ in range(int(s[MAX_IT])):
@@ -148,12 +169,17 @@ def lm_point(i, wi, h, wo, led_factor, spec_factor, y, pt, s, frame, state, yy):
             for cc in range(7):
                 a[r, cc] = jtj[r, cc]
             a[r, r] += lam * (max(jtj[r, r], 0.0) + floor) + 1e-30
-        solve_small(a, -g, delta)
+        for r in range(7):
+            rhs[r] = -g[r]
+        if iso:
+            tie_isotropic(a, rhs)
+        solve_small(a, rhs, delta)
+        if iso:
+            delta[4] = delta[3]
         # a roughness on its bound that the step pushes further out is held fixed
         held_x = (lax <= s[LO] + 1e-6 and delta[3] < 0) or (lax >= s[HI] - 1e-6 and delta[3] > 0)
         held_y = (lay <= s[LO] + 1e-6 and delta[4] < 0) or (lay >= s[HI] - 1e-6 and delta[4] > 0)
         if held_x or held_y:
-            rhs = -g.copy()
             for r, held in ((3, held_x), (4, held_y)):
                 if held:
                     for cc in range(7):
@@ -162,6 +188,8 @@ def lm_point(i, wi, h, wo, led_factor, spec_factor, y, pt, s, frame, state, yy):
                     a[r, r] = 1.0 + 1e-30
                     rhs[r] = 0.0
             solve_small(a, rhs, delta)
+            if iso:
+                delta[4] = delta[3]
         for r in range(7):
             if not math.isfinite(delta[r]):
                 delta[r] = 0.0

@@ -49,6 +49,13 @@ RESTART_TANGENT_DEG = (0.0, 45.0, 90.0, 135.0)
 # 0.01-2 % (noise-level choices between lobes the photographs do not tell apart: leather lost
 # 0.55 dB), while the misfits a restart repairs sat at ~10 % and fell by 80-90 %.
 RESTART_ABOVE_NOISE = 2.0
+# Model selection: an isotropic lobe (αx = αy, no tangent: 2 parameters fewer) replaces the
+# anisotropic fit unless the anisotropic one lowers the cost by more than this many noise
+# variances — the likelihood-ratio test with 2 degrees of freedom at 5 % (χ²₂, 0.95). At the
+# demo's noise the 32 photographs of an isotropic glossy paint are fitted a little better by a
+# spuriously stretched lobe, which then misplaces the highlight under a grazing light
+# (docs/reconstruction.md, "Isotropic unless the photographs say otherwise").
+ISOTROPIC_TEST_CHI2 = 5.991
 RESTART_MIN_COS_VIEW = 0.1  # a restart's view at most 84° from its normal (or the first fit's)
 _SKIP = int(FitFlags.DARK | FitFlags.FEW_SAMPLES | FitFlags.INVALID_INPUT)
 
@@ -66,6 +73,7 @@ def refine_with_measurements(
     weights: np.ndarray | None = None,
     geometry: PointGeometry | None = None,
     restarts: bool = True,
+    isotropic_test: bool = True,
 ) -> FitResult:
     """``fit`` (N points) refined against ``measurements`` (N, 3, k) = patterns (k, c) @ lumitexel.
 
@@ -79,7 +87,9 @@ def refine_with_measurements(
     RGB residual of the measurements. ``geometry``: ``point_geometry`` of ``positions``
     (float32, on ``device``) when the caller has it already. ``restarts``: points left above
     twice the noise level are refined again from a grid of starts (RESTART_ALPHAS x
-    RESTART_TANGENT_DEG) and keep the better of the two.
+    RESTART_TANGENT_DEG) and keep the better of the two. ``isotropic_test``: each point is
+    also fitted with an isotropic lobe, which it keeps unless the anisotropic fit is
+    significantly better (ISOTROPIC_TEST_CHI2).
     """
     if not 0.0 <= noise < 1.0:
         raise ValueError(f"noise must be in [0, 1), got {noise}")
@@ -99,7 +109,8 @@ def refine_with_measurements(
     if idx.size == 0:
         return out
     if weights is None:
-        _refine_group(rig, fit, out, idx, b, proj, pos, device, settings, cancel, geometry, restarts)
+        _refine_group(rig, fit, out, idx, b, proj, pos, device, settings, cancel, geometry, restarts,
+                      isotropic_test)
         return out
     w = np.asarray(weights, np.float32)
     if w.shape != (len(fit), proj.shape[0]):
@@ -113,14 +124,14 @@ def refine_with_measurements(
         wk = torch.as_tensor(row[keep], dtype=dt, device=device)
         sel = torch.as_tensor(keep, device=device)
         _refine_group(rig, fit, out, members, b[:, :, sel] * wk, proj[sel] * wk[:, None], pos, device,
-                      settings, cancel, geometry, restarts)
+                      settings, cancel, geometry, restarts, isotropic_test)
     return out
 
 
 def _refine_group(rig: Rig, fit: FitResult, out: FitResult, idx: np.ndarray, b: torch.Tensor,
                   proj: torch.Tensor, pos: torch.Tensor, device: str, settings: LmSettings,
                   cancel: Callable[[], bool] | None, geometry: PointGeometry | None = None,
-                  restarts: bool = True) -> None:
+                  restarts: bool = True, isotropic_test: bool = True) -> None:
     """Refine the points ``idx`` of ``fit`` against measurements ``b`` through ``proj``, into ``out``."""
     sel = torch.as_tensor(idx, device=device)
     dt = b.dtype
@@ -142,6 +153,8 @@ def _refine_group(rig: Rig, fit: FitResult, out: FitResult, idx: np.ndarray, b: 
         state = levenberg_marquardt(geo, grey, state, settings, cancel, proj, engine=engine)
         if restarts:
             state = _restart_above_noise(geo, grey, state, proj, settings, cancel, engine)
+        if isotropic_test:
+            state = _prefer_isotropic(geo, grey, state, proj, settings, cancel, engine)
         ax, ay = torch.exp(state.log_ax), torch.exp(state.log_ay)
         colour = engine.colour_fit(geo, rgb, state.frame, ax, ay, proj)
         rho_d, rho_s, residual = colour.rho_d, colour.rho_s, colour.residual
@@ -194,6 +207,27 @@ def _restart_above_noise(geo: PointGeometry, grey: torch.Tensor, state: LmState,
     for name in _STATE_FIELDS:
         getattr(state, name)[keep] = getattr(again, name)[better]
     state.iterations[todo] += again.iterations
+    return state
+
+
+def _prefer_isotropic(geo: PointGeometry, grey: torch.Tensor, state: LmState, proj: torch.Tensor,
+                      settings: LmSettings, cancel: Callable[[], bool] | None, engine: FitEngine) -> LmState:
+    """``state`` with each point replaced by its isotropic fit (started at the geometric mean
+    roughness) unless the anisotropic one is significantly better: by more than
+    ISOTROPIC_TEST_CHI2 noise variances, the variance per measurement being the larger of the
+    noise level's (settings.good_enough, relative) and the anisotropic residual's own
+    estimate (as pipeline.fit.confidence takes it)."""
+    k = grey.shape[1]
+    alpha = torch.exp(0.5 * (state.log_ax + state.log_ay))
+    start = initial_state(geo, grey, state.frame.clone(), alpha, alpha.clone(), proj, engine=engine)
+    iso = levenberg_marquardt(geo, grey, start, replace(settings, isotropic=True), cancel, proj,
+                              engine=engine)
+    yy = torch.sum(grey * grey, dim=-1)
+    variance = torch.maximum(settings.good_enough ** 2 * yy / k, state.cost / max(k - 7, 1))
+    simpler = iso.cost <= state.cost + ISOTROPIC_TEST_CHI2 * variance
+    for name in _STATE_FIELDS:
+        getattr(state, name)[simpler] = getattr(iso, name)[simpler]
+    state.iterations += iso.iterations
     return state
 
 

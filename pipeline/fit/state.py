@@ -22,6 +22,9 @@ class LmSettings:
     # a point whose relative residual ||r|| / ||y|| is at or below this is done: with noisy
     # data, the discrepancy principle (stop at the noise level, do not fit the noise)
     good_enough: float = 0.0
+    # fit an isotropic lobe: ln αy moves with ln αx (start them equal) and the frame does not
+    # turn about its normal (a model-selection alternative, pipeline.fit.refine)
+    isotropic: bool = False
 
 
 @dataclass

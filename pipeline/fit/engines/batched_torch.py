@@ -28,6 +28,18 @@ COLOUR_CHUNK_ELEMENTS = 1 << 20
 COMPACT_BELOW = 0.85
 
 
+def tie_isotropic(a: torch.Tensor, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The damped systems ``a δ = -g`` (N, 7, 7) for isotropic lobes (lm_kernel.tie_isotropic):
+    ln αy's row and column summed into ln αx's and held with the rotation about the normal;
+    set δ[:, 4] = δ[:, 3] after the solve."""
+    tie = torch.eye(NUM_PARAMS, dtype=a.dtype, device=a.device)
+    tie[4, 3] = 1.0  # δ = P δ': ln αy takes ln αx's step
+    tie[2, 2] = tie[4, 4] = 0.0
+    held = torch.zeros_like(tie)
+    held[2, 2] = held[4, 4] = 1.0
+    return tie.T @ a @ tie + held, g @ tie
+
+
 class PointProblems:
     """Targets ``y`` (N, c) (or measurements (N, k) with ``projection``) of points ``geo``,
     for the batched torch loop: a working set that :meth:`keep` narrows, and the torch
@@ -144,7 +156,11 @@ class BatchedTorchEngine:
             damp = torch.clamp(diag, min=0) + floor
             a = h + (lam[work].unsqueeze(-1) * damp).unsqueeze(-1) * eye
             gw = g[work]
+            if settings.isotropic:
+                a, gw = tie_isotropic(a, gw)
             delta = -torch.linalg.solve(a + 1e-30 * eye, gw)
+            if settings.isotropic:
+                delta[:, 4] = delta[:, 3]
             # a roughness on its bound that the step pushes further out is held fixed and the
             # step re-solved without it (otherwise clipping spoils the step of the others)
             la = torch.stack([ws.log_ax, ws.log_ay], dim=-1)
@@ -155,6 +171,8 @@ class BatchedTorchEngine:
                 mask = (free.unsqueeze(-1) & free.unsqueeze(-2)).to(dt)
                 a_held = a * mask + eye * (~free).to(dt).unsqueeze(-1)
                 delta = -torch.linalg.solve(a_held + 1e-30 * eye, gw * free.to(dt))
+                if settings.isotropic:
+                    delta[:, 4] = delta[:, 3]
             delta = torch.nan_to_num(delta, nan=0.0, posinf=0.0, neginf=0.0)
 
             omega = delta[:, :3]

@@ -118,13 +118,14 @@ class CompiledCpuEngine:
         arrays = geo.kernel_arrays()
         yn = y.contiguous().numpy()
         pt = projection_for_kernels(projection)
-        s = np.zeros(12)
+        s = np.zeros(lm_kernel.NUM_SETTINGS)
         s[[lm_kernel.LO, lm_kernel.HI]] = math.log(settings.alpha_min), math.log(settings.alpha_max)
         s[lm_kernel.NZ_MIN], s[lm_kernel.MAX_IT] = settings.normal_z_min, settings.max_iterations
         s[lm_kernel.FTOL], s[lm_kernel.XTOL] = settings.ftol, settings.xtol
         s[lm_kernel.LAM0], s[lm_kernel.LAM_MAX] = settings.lambda_init, settings.lambda_max
         s[lm_kernel.MAX_ROT], s[lm_kernel.MAX_LA] = settings.max_rotation, settings.max_log_alpha_step
         s[lm_kernel.EXACT] = exact
+        s[lm_kernel.ISO] = 1.0 if settings.isotropic else 0.0
         frames = state.frame.to(torch.float64).contiguous().numpy().copy()
         values = torch.stack([state.log_ax, state.log_ay, state.rho_d, state.rho_s, state.cost],
                              dim=1).to(torch.float64)
