@@ -18,7 +18,13 @@ from typing import Any
 
 from pipeline.errors import CancelledError, LumistageError
 from pipeline.fileio import atomic_write_json, load_json_object
-from pipeline.reconstruct import DEFAULT_CHUNK_PIXELS, DEFAULT_DECODE, ChunkRunner, reconstruct_steps
+from pipeline.reconstruct import (
+    DEFAULT_CHUNK_PIXELS,
+    DEFAULT_DECODE,
+    ChunkRunner,
+    reconstruct_steps,
+    refinement_record,
+)
 
 REPORT_NAME = "batch-report.json"
 REPORT_FORMAT = "lumistage-batch-report"
@@ -99,7 +105,7 @@ def is_complete(session: Path, out: Path, opts: BatchOptions) -> bool:
     if meta.get("model") is None:  # OLAT: no model, no decode or refinement options
         return manifest.get("kind") == "olat"
     sha = (manifest.get("model") or {}).get("sha256")
-    refinement = {"in_measurement_space": True, "noise": opts.noise} if opts.refine else None
+    refinement = refinement_record(opts.noise) if opts.refine else None
     return ((sha is None or meta["model"].get("sha256") == sha) and meta.get("decode") == opts.decode
             and meta.get("refinement") == refinement)
 

@@ -100,6 +100,14 @@ class TexelGrid:
         return texel_centres(self.shape, self.extent_mm)
 
 
+def refinement_record(noise: float) -> dict[str, Any]:
+    """maps.json's ``refinement`` of a refined reconstruction (a batch compares it to skip
+    maps made the same way)."""
+    from pipeline.fit.refine import ISOTROPIC_TEST_CHI2
+
+    return {"in_measurement_space": True, "noise": noise, "isotropic_test_chi2": ISOTROPIC_TEST_CHI2}
+
+
 def resolve_device(device: str) -> str:
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
@@ -520,7 +528,8 @@ def _fit_chunk(plan: FitSpec, meas: np.ndarray, positions: np.ndarray, device: s
         settings = None if plan.refine else LmSettings(max_iterations=0)
         fit = refine_with_measurements(plan.fit_rig, fit, calibrated, plan.model.patterns_quantized(),
                                        positions, device=device, noise=plan.noise if plan.refine else 0.0,
-                                       settings=settings, cancel=cancel, weights=weights, geometry=geo)
+                                       settings=settings, cancel=cancel, weights=weights, geometry=geo,
+                                       isotropic_test=plan.refine)
     arrays = _albedos_in_range({k: np.asarray(getattr(fit, k)) for k in _FIT_FIELDS})
     stage("refine")
     t = time.perf_counter()
@@ -796,8 +805,8 @@ def _assemble(plan: _Plan, fits: dict[str, np.ndarray], seconds: float, device: 
             "model": None if plan.model is None else {"path": str(plan.model.path),
                                                       "sha256": plan.model.sha256},
             "calibration": plan.calibration.source,
-            "refinement": ({"in_measurement_space": True, "noise": plan.noise}
-                           if plan.model is not None and plan.refine else None),
+            "refinement": (refinement_record(plan.noise) if plan.model is not None and plan.refine
+                           else None),
             "decode": None if plan.model is None else plan.decode,
             "pixels_fitted": int(plan.pixels.size),
             "texel_to_pixel": "the pixel inside the texel closest to its centre, else the pixel the "

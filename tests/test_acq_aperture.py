@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 from test_acq_capture import Rigged  # the virtual controller and a camera binned 8 on it
@@ -215,3 +217,33 @@ def test_a_fixed_bracket_is_checked_at_its_own_shortest_frame(tmp_path, mini_rig
                                    done.pixel_positions()[1], 1 / 4000, 0.97 * 4095)
     assert stop["f_number"] > at_the_floor.f_number  # 1 ms takes more light than 0.25 ms
     assert stop["clipped_images"] == 0 and all(r.saturated_pixels == 0 for r in done.records().values())
+
+
+def test_a_metered_studio_preview_stops_down_as_the_capture_would(mini_rig, sample, rigs):
+    """The studio's Capture preview (``preview_job``, metered) chooses the stop the capture would for
+    the pattern it shows, so it shows the highlight unclipped; unmetered, it keeps the lens as it is."""
+    pytest.importorskip("PySide6")
+    from app.studio.panels.capture_panel import preview_job
+    from pipeline.acquisition.geometry import SampleRegion, pixel_positions
+
+    hot = rigs(gain=HOT_GAIN, f_number=32.0)
+    lit = np.full(mini_rig.num_leds, 255, np.uint8)
+    frame, exposure_s, stop = preview_job(None, hot.camera, hot.client, lit, 0.01, True,
+                                          mini_rig.sample_region)
+    assert stop.start_f_number == 4.0 and 4.0 < stop.f_number < 32.0 and stop.clipped_images == 0
+    assert hot.camera.f_number == stop.f_number
+    r = mini_rig.sample_region
+    _, valid = pixel_positions(hot.camera.model, hot.camera.width, hot.camera.height,
+                               SampleRegion(r.center, r.size))
+    assert exposure_s >= floor_exposure(hot.camera, 1 / 4000)
+    assert not np.any(frame[valid] >= 4095 * 0.97)
+    # the same pattern one stop wider open clips at the floor: the choice was needed
+    hot.camera.set_f_number(F_STOPS[F_STOPS.index(stop.f_number) - 1])
+    hot.client.upload_pattern(0, lit)
+    hot.client.show(0)
+    time.sleep(hot.client.info().settle_s)
+    wider = hot.camera.capture(floor_exposure(hot.camera, 1 / 4000))
+    hot.client.all_off()
+    assert np.any(wider[valid] >= 4095 * 0.97)
+    _, _, unmetered = preview_job(None, hot.camera, hot.client, lit, 1e-3, False, mini_rig.sample_region)
+    assert unmetered is None

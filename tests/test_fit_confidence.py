@@ -49,7 +49,10 @@ def test_predicted_std_matches_the_scatter_of_noisy_fits(mini_rig, setting):
     from pipeline.fit.refine import refine_with_measurements
 
     patterns, positions, truth, noisy = setting
-    fit = refine_with_measurements(mini_rig, truth, noisy, patterns, positions, noise=0.0)
+    # the scatter of the anisotropic model's own fits (the isotropy test would swap some of
+    # these 2:1 lobes for isotropic ones, which is not the spread the linearisation predicts)
+    fit = refine_with_measurements(mini_rig, truth, noisy, patterns, positions, noise=0.0,
+                                   isotropic_test=False)
     angle = np.degrees(np.arccos(np.clip(np.sum(fit.normal * truth.normal, -1), -1, 1)))
     actual_normal = float(np.sqrt(np.mean(angle**2)))
     actual_log_ax = float(np.sqrt(np.mean(np.log(fit.alpha_x / truth.alpha_x) ** 2)))

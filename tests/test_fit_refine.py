@@ -155,13 +155,16 @@ def test_an_isotropic_lobe_is_kept_isotropic_unless_the_photographs_say_otherwis
     start.alpha_y = np.clip(ay * 0.8, 0.005, 0.6).astype(np.float32)
     start.tangent = tangent.astype(np.float32)
     args = (mini_rig, start, meas.numpy(), patterns.float(), data.positions[keep])
-    tested = refine_with_measurements(*args, restarts=False, noise=0.0058)
-    plain = refine_with_measurements(*args, restarts=False, isotropic_test=False, noise=0.0058)
+    grey_noise = 0.01 / np.sqrt(3.0)  # 1 % per channel, averaged over three: the grey residual's level
+    tested = refine_with_measurements(*args, restarts=False, noise=grey_noise)
+    plain = refine_with_measurements(*args, restarts=False, isotropic_test=False, noise=grey_noise)
     stretch = lambda fit: np.abs(np.log(fit.alpha_x / fit.alpha_y))  # noqa: E731
     iso = np.arange(n) < half
-    print("DBG", np.mean(stretch(tested)[~iso] < 1e-6), np.median(stretch(plain)[~iso]), np.median(stretch(tested)[~iso]))
     assert np.mean(stretch(tested)[iso] < 1e-6) >= 0.7
     assert np.mean(stretch(plain)[iso] < 1e-6) <= 0.1  # (equal only where it was chosen)
+    # (seen: 1.0 and 0.0 of the isotropic points; 23 % of the brushed ones, which mini's 16
+    # patterns at this noise fit isotropically within the test's margin, median ratio 3.95)
+    assert np.mean(stretch(tested)[~iso] < 1e-6) <= 0.4
     assert np.median(stretch(tested)[~iso]) > np.log(3.0)  # the truth's ratio is 5
     # chosen isotropic only where it fits almost as well: never far worse in measurement space
     assert np.all(tested.residual <= plain.residual * 1.5 + 1e-4)

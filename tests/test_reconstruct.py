@@ -156,7 +156,8 @@ def test_refinement_against_the_photographs_beats_the_decoded_fit(patterns_sessi
 
     refined = load_maps(plain_maps[0])
     decoded = load_maps(reconstruct_session(patterns_session, tmp_path / "decoded", refine=False))
-    assert refined.metadata["refinement"] == {"in_measurement_space": True, "noise": 0.01}
+    assert refined.metadata["refinement"] == {"in_measurement_space": True, "noise": 0.01,
+                                              "isotropic_test_chi2": 5.991}
     assert decoded.metadata["refinement"] is None
     gt = _uniform_sample(RESOLUTION)
     m = refined.mask & decoded.mask

@@ -5,7 +5,8 @@ The question behind the kang2018 demo's worst renders: is a sharp lobe lost by t
 Points of a known material are rendered on the model's rig (flat, at random places in the
 sample region), measured through the model's uint8 patterns with relative Gaussian noise
 per colour channel, and refined against those measurements by the reconstruction's own
-measurement-space refinement (``pipeline.fit.refine``, restarts off), **started at the
+measurement-space refinement (``pipeline.fit.refine``, restarts and isotropy test off:
+what the anisotropic model alone makes of the measurements), **started at the
 ground truth**. If the fit leaves the truth, the # measurements at that noise do not tell
 the true lobe from the one it moves to; no decoder can fix that. The OLAT fit of the same
 points (every LED's value with the same relative noise, fitted from the fitter's own
@@ -159,7 +160,8 @@ def identifiability(models: Sequence[str], materials: Sequence[str], noises: Seq
                 # the reconstruction's stop (its default noise level) and no stop at all
                 for stop_name, stop in (("stop 1 %", DEFAULT_NOISE), ("converged", 0.0)):
                     fit = refine_with_measurements(rig, _fit_at_truth(truth), measured, patterns,
-                                                   truth["position"].numpy(), noise=stop, restarts=False)
+                                                   truth["position"].numpy(), noise=stop, restarts=False,
+                                                   isotropic_test=False)
                     add(model_name, material_name, noise, stop_name,
                         {**_scores(rig_t, truth, m, fit), "grey_residual_at_truth_median": at_truth})
             if olat:

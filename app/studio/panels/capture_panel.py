@@ -32,7 +32,7 @@ from PySide6.QtWidgets import (
 
 from app.studio.panels.base import Panel, ProgressWithEta
 from app.studio.panels.device_picker import DevicePicker, camera_entries
-from app.studio.parts import need_attr
+from app.studio.parts import need, need_attr
 from app.studio.session_state import Step, StepState
 from widgets._qimage import linear_to_srgb8, rgb_to_qimage
 from widgets.histogram_view import HistogramView
@@ -136,10 +136,14 @@ def make_camera(_token, spec: str, rig, virtual, binning: int, seed: int = 0):
     return camera
 
 
-def preview_job(_token, camera, client, pattern: np.ndarray | None, exposure_s: float, meter: bool = False):
+def preview_job(_token, camera, client, pattern: np.ndarray | None, exposure_s: float, meter: bool = False,
+                region=None):
     """Worker job: light a pattern (or every LED at a quarter) and take one frame after the LEDs'
     settle time; with ``meter``, at the exposure the capture's metering would choose (whole PWM
-    periods) instead of ``exposure_s``. Returns (frame, exposure in seconds)."""
+    periods) instead of ``exposure_s``, and for a lens the program sets at the stop the capture
+    would choose for this pattern (no sample pixel of ``region``, the rig's sample region,
+    saturated at the shortest exposure). Returns (frame, exposure in seconds, the stop's
+    ApertureChoice or None)."""
     info = client.info()
     c = info.num_leds
     if pattern is not None:
@@ -149,13 +153,31 @@ def preview_job(_token, camera, client, pattern: np.ndarray | None, exposure_s: 
         client.set_leds(list(range(c)), [64] * c)
     try:
         time.sleep(info.settle_s)  # until then the LEDs may still show what was lit before
+        choice = None
         if meter:
+            period = 1.0 / info.pwm_hz if info.pwm_hz else None
+            choice = _preview_stop(camera, region, period)
             meter_exposure = need_attr("pipeline.acquisition.hdr", "meter_exposure", "Preview")
-            exposure_s = meter_exposure(camera, None, period_s=1.0 / info.pwm_hz if info.pwm_hz else None)
+            exposure_s = meter_exposure(camera, None, period_s=period)
         frame = camera.capture(exposure_s)
     finally:
         client.all_off()
-    return frame, exposure_s
+    return frame, exposure_s, choice
+
+
+def _preview_stop(camera, region, period_s: float | None):
+    """The capture's stop choice for what is lit now (pipeline.acquisition.aperture), or None for a
+    camera whose aperture the program does not set."""
+    stops = need("pipeline.acquisition.aperture", "Preview")
+    if not stops.has_aperture(camera):
+        return None
+    geometry = need("pipeline.acquisition.geometry", "Preview")
+    bracket = need_attr("pipeline.acquisition.hdr", "BracketSettings", "Preview")
+    area = None if region is None else geometry.SampleRegion(region.center, region.size)
+    _, valid = geometry.pixel_positions(camera.model, camera.width, camera.height, area)
+    floor = stops.floor_exposure(camera, period_s)
+    return stops.choose_aperture(camera, lambda _index: None, [0], valid, floor,
+                                 bracket(base_exposure_s=1.0).saturation_counts)
 
 
 class _TokenBridge:
@@ -521,6 +543,7 @@ class CapturePanel(Panel):
                 self.state.note_slot_written(0, pattern)
             metered = self.auto_exposure.isChecked()
             self.ctx.run("preview", preview_job, camera, client, pattern, exposure, metered,
+                         self.state.rig.sample_region,
                          on_return=lambda result: self._show_preview(*result, metered=metered),
                          context="Preview")
 
@@ -538,8 +561,9 @@ class CapturePanel(Panel):
             rgb[clipped] = (255, 0, 255)
         self.preview.set_image(rgb_to_qimage(rgb))
 
-    def _show_preview(self, frame: np.ndarray, exposure_s: float | None = None,
+    def _show_preview(self, frame: np.ndarray, exposure_s: float | None = None, stop=None,
                       metered: bool = False) -> None:
+        """``stop``: the ApertureChoice the preview job made (metered, a lens the program sets)."""
         full = FULL_COUNTS
         sat = float(np.mean(frame >= full * CLIP_FRACTION)) * 100
         self._preview_frame = frame
@@ -552,8 +576,12 @@ class CapturePanel(Panel):
         ms = self.exposure_ms.value() if exposure_s is None else exposure_s * 1000
         how = ("metered as the capture meters" if metered else "capture meters its own exposure"
                if self.auto_exposure.isChecked() else "the set exposure")
-        stop = getattr(self.camera, "f_number", None)  # a lens the capture sets (the virtual camera's)
-        at = f"{ms:.3g} ms" + (f", f/{stop:g}" if stop else "")
+        f_number = getattr(self.camera, "f_number", None)  # a lens the capture sets (the virtual camera's)
+        at = f"{ms:.3g} ms" + (f", f/{f_number:g}" if f_number else "")
+        if stop is not None and stop.f_number != stop.start_f_number:
+            at += f" (stopped down from f/{stop.start_f_number:g}, as the capture will for this pattern)"
+        if stop is not None and stop.clipped_images:
+            advice = " — clips even at the smallest stop: lower the gain or add a neutral-density filter"
         self._say(f"preview at {at}: max {float(frame.max()):.0f} of 4095 "
                   f"counts, {sat:.1f} % saturated{advice} ({how})")
         if self.state.step_state(Step.CAPTURE) == StepState.NOT_STARTED:
