@@ -56,6 +56,11 @@ RESTART_ABOVE_NOISE = 2.0
 # spuriously stretched lobe, which then misplaces the highlight under a grazing light
 # (docs/reconstruction.md, "Isotropic unless the photographs say otherwise").
 ISOTROPIC_TEST_CHI2 = 5.991
+# An isotropic start (the geometric mean roughness, the anisotropic fit's frame) this many noise
+# variances above the anisotropic cost is not refined: LM never brought one within the test (on
+# the kang2018 demos the chosen points started at most 135 variances above, the brushed disc's at
+# 1,039 and more), and those points made the test cost 1.4x the refinement's time on brushed metal.
+ISOTROPIC_SCREEN = 1000.0
 RESTART_MIN_COS_VIEW = 0.1  # a restart's view at most 84° from its normal (or the first fit's)
 _SKIP = int(FitFlags.DARK | FitFlags.FEW_SAMPLES | FitFlags.INVALID_INPUT)
 
@@ -216,18 +221,22 @@ def _prefer_isotropic(geo: PointGeometry, grey: torch.Tensor, state: LmState, pr
     roughness) unless the anisotropic one is significantly better: by more than
     ISOTROPIC_TEST_CHI2 noise variances, the variance per measurement being the larger of the
     noise level's (settings.good_enough, relative) and the anisotropic residual's own
-    estimate (as pipeline.fit.confidence takes it)."""
+    estimate (as pipeline.fit.confidence takes it). Starts beyond ISOTROPIC_SCREEN are not refined."""
     k = grey.shape[1]
     alpha = torch.exp(0.5 * (state.log_ax + state.log_ay))
     start = initial_state(geo, grey, state.frame.clone(), alpha, alpha.clone(), proj, engine=engine)
-    iso = levenberg_marquardt(geo, grey, start, replace(settings, isotropic=True), cancel, proj,
-                              engine=engine)
     yy = torch.sum(grey * grey, dim=-1)
     variance = torch.maximum(settings.good_enough ** 2 * yy / k, state.cost / max(k - 7, 1))
-    simpler = iso.cost <= state.cost + ISOTROPIC_TEST_CHI2 * variance
+    near = torch.nonzero(start.cost <= state.cost + ISOTROPIC_SCREEN * variance).flatten()
+    if near.numel() == 0:
+        return state
+    iso = levenberg_marquardt(geo, grey, start.take(near), replace(settings, isotropic=True), cancel, proj,
+                              engine=engine, rows=near)
+    simpler = iso.cost <= state.cost[near] + ISOTROPIC_TEST_CHI2 * variance[near]
+    chosen = near[simpler]
     for name in _STATE_FIELDS:
-        getattr(state, name)[simpler] = getattr(iso, name)[simpler]
-    state.iterations += iso.iterations
+        getattr(state, name)[chosen] = getattr(iso, name)[simpler]
+    state.iterations[near] += iso.iterations
     return state
 
 
