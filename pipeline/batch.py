@@ -42,6 +42,7 @@ class BatchOptions:
     refine: bool = True
     noise: float = 0.01
     decode: str = DEFAULT_DECODE
+    isotropic_test: bool = True  # as reconstruct (False: --always-anisotropic)
     restart: bool = False  # redo complete sessions too, and discard partial chunks
 
 
@@ -105,7 +106,7 @@ def is_complete(session: Path, out: Path, opts: BatchOptions) -> bool:
     if meta.get("model") is None:  # OLAT: no model, no decode or refinement options
         return manifest.get("kind") == "olat"
     sha = (manifest.get("model") or {}).get("sha256")
-    refinement = refinement_record(opts.noise) if opts.refine else None
+    refinement = refinement_record(opts.noise, opts.isotropic_test) if opts.refine else None
     return ((sha is None or meta["model"].get("sha256") == sha) and meta.get("decode") == opts.decode
             and meta.get("refinement") == refinement)
 
@@ -165,6 +166,7 @@ def batch_reconstruct_steps(sessions: Sequence[str | Path], out_root: str | Path
                 for ev in reconstruct_steps(folder, out, device=opts.device, chunk_pixels=opts.chunk_pixels,
                                             resume=not opts.restart, resolution=opts.resolution,
                                             refine=opts.refine, noise=opts.noise, decode=opts.decode,
+                                            isotropic_test=opts.isotropic_test,
                                             runner=runner):
                     last_total = ev.total
                     yield event(i, ev.done, ev.total, ev.stage, ev.message)

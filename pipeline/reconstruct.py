@@ -100,12 +100,14 @@ class TexelGrid:
         return texel_centres(self.shape, self.extent_mm)
 
 
-def refinement_record(noise: float) -> dict[str, Any]:
+def refinement_record(noise: float, isotropic_test: bool = True) -> dict[str, Any]:
     """maps.json's ``refinement`` of a refined reconstruction (a batch compares it to skip
-    maps made the same way)."""
+    maps made the same way); ``isotropic_test_chi2`` is null when every lobe was fitted
+    anisotropic."""
     from pipeline.fit.refine import ISOTROPIC_TEST_CHI2
 
-    return {"in_measurement_space": True, "noise": noise, "isotropic_test_chi2": ISOTROPIC_TEST_CHI2}
+    return {"in_measurement_space": True, "noise": noise,
+            "isotropic_test_chi2": ISOTROPIC_TEST_CHI2 if isotropic_test else None}
 
 
 def resolve_device(device: str) -> str:
@@ -268,6 +270,7 @@ class FitSpec:
     decode: str
     refine: bool
     noise: float
+    isotropic_test: bool = True  # pipeline.fit.refine's model selection (with refine only)
 
     def to(self, device: str) -> FitSpec:
         """This spec with its model on ``device`` (itself when it is there already)."""
@@ -310,13 +313,15 @@ class _Plan:
 
     def __init__(self, session: Any, resolution: int | None, device: str, refine: bool = True,
                  noise: float = DEFAULT_NOISE, decode: str = DEFAULT_DECODE,
-                 chunk_pixels: int = DEFAULT_CHUNK_PIXELS, saturation_mask: bool = True) -> None:
+                 chunk_pixels: int = DEFAULT_CHUNK_PIXELS, saturation_mask: bool = True,
+                 isotropic_test: bool = True) -> None:
         if decode not in DECODE_MODES:
             raise LumistageError(f"decode mode must be one of {', '.join(DECODE_MODES)}, got {decode!r}")
         self.session = session
         self.refine = refine
         self.decode = decode
         self.noise = noise
+        self.isotropic_test = isotropic_test
         self.kind = session.kind
         self.grid = texel_grid(session, resolution)
         self.calibration = _Calibration.of(session)
@@ -364,7 +369,7 @@ class _Plan:
 
     def spec(self) -> FitSpec:
         return FitSpec(self.model, self.fit_rig, self.calibration.color, float(self.scale), self.decode,
-                       self.refine, float(self.noise))
+                       self.refine, float(self.noise), self.isotropic_test)
 
     def fingerprint(self) -> str:
         """Identifies the inputs; partial results of another fingerprint are discarded."""
@@ -377,10 +382,10 @@ class _Plan:
             h.update(b"no-saturation-mask")
         if self.model is not None:
             h.update(self.model.sha256.encode())
-            # "restarts", "isotropic-test": chunks refined before the grid restarts or the isotropy
-            # test existed are not resumed into these
-            h.update(f"refine {self.noise!r} restarts isotropic-test".encode() if self.refine
-                     else b"decoded-only")
+            # "restarts": chunks refined before the grid restarts existed are not resumed into these;
+            # "isotropic-test": nor those refined without the isotropy test into runs with it
+            test = " isotropic-test" if self.isotropic_test else ""
+            h.update(f"refine {self.noise!r} restarts{test}".encode() if self.refine else b"decoded-only")
             if self.decode != "rgb":  # (rgb runs keep the fingerprint they always had)
                 h.update(f"decode {self.decode}".encode())
         return h.hexdigest()
@@ -529,7 +534,7 @@ def _fit_chunk(plan: FitSpec, meas: np.ndarray, positions: np.ndarray, device: s
         fit = refine_with_measurements(plan.fit_rig, fit, calibrated, plan.model.patterns_quantized(),
                                        positions, device=device, noise=plan.noise if plan.refine else 0.0,
                                        settings=settings, cancel=cancel, weights=weights, geometry=geo,
-                                       isotropic_test=plan.refine)
+                                       isotropic_test=plan.refine and plan.isotropic_test)
     arrays = _albedos_in_range({k: np.asarray(getattr(fit, k)) for k in _FIT_FIELDS})
     stage("refine")
     t = time.perf_counter()
@@ -584,6 +589,7 @@ def reconstruct_steps(
     decode: str = DEFAULT_DECODE,
     saturation_mask: bool = True,
     runner: ChunkRunner | None = None,
+    isotropic_test: bool = True,
 ) -> Iterator[ReconstructEvent]:
     """The reconstruction as a generator of progress events (a studio worker drives it).
 
@@ -592,7 +598,9 @@ def reconstruct_steps(
     OLAT sessions are fitted directly either way. ``decode``: one of DECODE_MODES.
     ``saturation_mask``: leave saturated measurements out of the fit and refinement and
     down-weight those below the noise floor (the capture's flags); texels that lose more
-    than LOST_FRACTION are flagged MEASUREMENTS_LOST.
+    than LOST_FRACTION are flagged MEASUREMENTS_LOST. ``isotropic_test``: the refinement keeps an
+    isotropic lobe wherever the anisotropic one is not significantly better (pipeline.fit.refine);
+    False fits every lobe anisotropic.
     ``runner``: where the chunks are fitted (default: here, one after the other on ``device``;
     pipeline.distributed.DaskRunner: on a Dask cluster). This process reads the session and
     writes every chunk and the maps either way.
@@ -613,7 +621,8 @@ def reconstruct_steps(
         raise LumistageError(f"{out}: the maps folder must not be the session folder")
     if not 0.0 <= noise < 1.0:
         raise LumistageError(f"measurement noise must be in [0, 1), got {noise}")
-    plan = _Plan(session, resolution, device, refine, noise, decode, chunk_pixels, saturation_mask)
+    plan = _Plan(session, resolution, device, refine, noise, decode, chunk_pixels, saturation_mask,
+                 isotropic_test)
     out = out.resolve()  # the real folder is swapped, not a symbolic link to it
     with output_lock(out, "reconstruction"):
         _prepare_out(out)
@@ -805,8 +814,8 @@ def _assemble(plan: _Plan, fits: dict[str, np.ndarray], seconds: float, device: 
             "model": None if plan.model is None else {"path": str(plan.model.path),
                                                       "sha256": plan.model.sha256},
             "calibration": plan.calibration.source,
-            "refinement": (refinement_record(plan.noise) if plan.model is not None and plan.refine
-                           else None),
+            "refinement": (refinement_record(plan.noise, plan.isotropic_test)
+                           if plan.model is not None and plan.refine else None),
             "decode": None if plan.model is None else plan.decode,
             "pixels_fitted": int(plan.pixels.size),
             "texel_to_pixel": "the pixel inside the texel closest to its centre, else the pixel the "
@@ -831,10 +840,11 @@ def reconstruct_session(
     decode: str = DEFAULT_DECODE,
     saturation_mask: bool = True,
     runner: ChunkRunner | None = None,
+    isotropic_test: bool = True,
 ) -> Path:
     """Interface G: reconstruct a session into a maps folder and return its path."""
     steps = reconstruct_steps(session_folder, out_folder, device, chunk_pixels, cancel, resume, resolution,
-                              refine, noise, decode, saturation_mask, runner)
+                              refine, noise, decode, saturation_mask, runner, isotropic_test)
     for event in steps:
         if progress is not None:
             progress(event.done, event.total)

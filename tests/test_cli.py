@@ -95,3 +95,21 @@ def test_studio_on_a_stale_display_says_so_instead_of_qt_aborting(monkeypatch: p
             assert display.display_problem() is None
     monkeypatch.setenv("DISPLAY", "not a display name")  # left for Qt to judge
     assert display.display_problem() is None
+
+
+def test_always_anisotropic_reaches_the_reconstruction_and_the_batch(monkeypatch) -> None:
+    parser = build_parser()
+    args = parser.parse_args(["reconstruct", "S", "--out", "M", "--always-anisotropic"])
+    assert args.isotropic_test is False
+    assert parser.parse_args(["reconstruct", "S", "--out", "M"]).isotropic_test is True
+    batch = parser.parse_args(["batch", "reconstruct", "S", "--out-root", "R", "--always-anisotropic"])
+    assert batch.isotropic_test is False
+    seen = {}
+
+    def steps(*_a, **kw):
+        seen.update(kw)
+        raise SystemExit(3)  # stop before any maps are read
+    monkeypatch.setattr("pipeline.reconstruct.reconstruct_steps", steps)
+    with pytest.raises(SystemExit):
+        args.func(args)
+    assert seen["isotropic_test"] is False

@@ -172,7 +172,22 @@ def test_refinement_against_the_photographs_beats_the_decoded_fit(patterns_sessi
     s = Session.open(patterns_session)
     prints = {_Plan(s, None, "cpu", refine, noise).fingerprint() for refine, noise in
               ((True, 0.01), (True, 0.02), (False, 0.01))}
-    assert len(prints) == 3
+    prints.add(_Plan(s, None, "cpu", True, 0.01, isotropic_test=False).fingerprint())
+    assert len(prints) == 4
+
+
+def test_always_anisotropic_fits_every_lobe_anisotropic(patterns_session, plain_maps, tmp_path):
+    """``isotropic_test=False`` (``--always-anisotropic``): no texel is taken isotropic, where the
+    default takes some of this isotropic sample's; maps.json says which was run."""
+    from pipeline.maps.svbrdf import load_maps
+    from pipeline.reconstruct import reconstruct_session
+
+    tested = load_maps(plain_maps[0])
+    always = load_maps(reconstruct_session(patterns_session, tmp_path / "always", isotropic_test=False))
+    assert always.metadata["refinement"]["isotropic_test_chi2"] is None
+    m = tested.mask & always.mask
+    equal = lambda maps: np.mean(maps.alpha_x[m] == maps.alpha_y[m])  # noqa: E731
+    assert equal(tested) > 0.2 and equal(always) < 0.02, (equal(tested), equal(always))
 
 
 def test_luminance_decode_recovers_colour_from_the_photographs(patterns_session, plain_maps, tmp_path):

@@ -30,6 +30,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--noise", type=float, default=DEFAULT_NOISE,
                    help=f"as reconstruct (default {DEFAULT_NOISE})")
     r.add_argument("--decode", choices=DECODE_MODES, default=DEFAULT_DECODE, help="as reconstruct")
+    r.add_argument("--always-anisotropic", dest="isotropic_test", action="store_false",
+                   help="as reconstruct --always-anisotropic")
     r.add_argument("--restart", action="store_true",
                    help="redo every session, complete ones included, from the start")
     r.add_argument("--device-torch", dest="torch_device", default="auto",
@@ -109,7 +111,8 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     device = args.torch_device if args.workers or args.scheduler else torch_device(args.torch_device)
     with runner_for(args, device) as (runner, client_device):
         opts = BatchOptions(device=client_device, chunk_pixels=args.chunk, resolution=args.resolution,
-                            refine=args.refine, noise=args.noise, decode=args.decode, restart=args.restart)
+                            refine=args.refine, noise=args.noise, decode=args.decode, restart=args.restart,
+                            isotropic_test=args.isotropic_test)
         final = None
         for ev in batch_reconstruct_steps(args.sessions, args.out_root, opts, runner):
             if ev.stage == "summary":

@@ -37,6 +37,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--noise", type=float, default=DEFAULT_NOISE,
                    help="relative noise of the measurements, where the refinement stops "
                    f"(default {DEFAULT_NOISE})")
+    p.add_argument("--always-anisotropic", dest="isotropic_test", action="store_false",
+                   help="fit every lobe anisotropic; by default the refinement keeps an isotropic lobe "
+                   "wherever the anisotropic one does not fit the photographs significantly better "
+                   "(a likelihood-ratio test at 5%%; for materials known to be brushed or woven)")
     p.add_argument("--decode", choices=DECODE_MODES, default=DEFAULT_DECODE,
                    help="luminance: decode each pixel once and take its colour from the photographs; "
                    f"rgb: decode each colour channel (default {DEFAULT_DECODE})")
@@ -56,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
     with runner_for(args, device) as (runner, client_device):
         for ev in reconstruct_steps(args.session, args.out, device=client_device, chunk_pixels=args.chunk,
                                     resume=not args.restart, resolution=args.resolution, refine=args.refine,
-                                    noise=args.noise, decode=args.decode, runner=runner):
+                                    noise=args.noise, decode=args.decode, runner=runner,
+                                    isotropic_test=args.isotropic_test):
             print(f"[{ev.stage} {ev.done}/{ev.total}] {ev.message}", flush=True)
     from pipeline.acquisition.session import Session
     from pipeline.maps.confidence import load_confidence, summary_text

@@ -44,7 +44,8 @@ def progress_numbers(value) -> tuple[int, int, str] | None:
     return None
 
 
-def cluster_job(token, cluster: dict, session: Path, out: Path, device: str, refine: bool, noise: float):
+def cluster_job(token, cluster: dict, session: Path, out: Path, device: str, refine: bool, noise: float,
+                isotropic_test: bool = True):
     """Worker job on the Dask cluster ``cluster`` (address, tls_ca_file, tls_cert, tls_key): first
     yields ("cluster", description, dashboard link or None), then the reconstruction's events."""
     from pipeline.distributed import ClusterOptions, DaskRunner, open_cluster
@@ -56,12 +57,12 @@ def cluster_job(token, cluster: dict, session: Path, out: Path, device: str, ref
     with open_cluster(opts) as c:
         yield ("cluster", c.description, c.dashboard_link)
         yield from reconstruct_steps(session, out, "cpu", cancel=token.cancelled, resume=True, refine=refine,
-                                     noise=noise, runner=DaskRunner(c, device))
+                                     noise=noise, runner=DaskRunner(c, device), isotropic_test=isotropic_test)
     return out, load_maps(out)
 
 
 def reconstruct_job(token, session: Path, out: Path, device: str, refine: bool = True, noise: float = 0.01,
-                    cluster: dict | None = None):
+                    cluster: dict | None = None, isotropic_test: bool = True):
     """Worker job: the pipeline's reconstruction generator (each event a progress report and a
     cancel point), or its callback form when only that exists."""
     from app.studio.parts import has_part
@@ -70,10 +71,11 @@ def reconstruct_job(token, session: Path, out: Path, device: str, refine: bool =
     import pipeline.reconstruct as rec
 
     if cluster and cluster.get("address"):
-        folder, _ = yield from cluster_job(token, cluster, session, out, device, refine, noise)
+        folder, _ = yield from cluster_job(token, cluster, session, out, device, refine, noise,
+                                           isotropic_test)
     elif has_part("pipeline.reconstruct") and hasattr(rec, "reconstruct_steps"):
         yield from rec.reconstruct_steps(session, out, device, cancel=token.cancelled, resume=True,
-                                         refine=refine, noise=noise)
+                                         refine=refine, noise=noise, isotropic_test=isotropic_test)
         folder = out
     else:
         folder = Path(rec.reconstruct_session(session, out, device=device, progress=token.progress,
@@ -144,6 +146,13 @@ class ReconstructPanel(Panel):
         self.noise.setSuffix(" % noise")
         self.noise.setToolTip("Relative noise of the photographs; the refinement stops there")
         self.refine.toggled.connect(self.noise.setEnabled)
+        self.prefer_isotropic = QCheckBox("prefer isotropic")
+        self.prefer_isotropic.setChecked(True)
+        self.prefer_isotropic.setToolTip(
+            "Keep an isotropic highlight wherever a stretched one does not fit the photographs "
+            "significantly better (a likelihood-ratio test at 5 %). Off: every texel anisotropic, "
+            "for materials known to be brushed or woven (docs/reconstruction.md)")
+        self.refine.toggled.connect(self.prefer_isotropic.setEnabled)
         self.cluster_edit = QLineEdit(self.ctx.settings.get("cluster_address"))
         self.cluster_edit.setPlaceholderText("this PC")
         self.cluster_edit.setToolTip("Dask scheduler to fit on (tls://HOST:PORT), kept in the settings; "
@@ -172,6 +181,7 @@ class ReconstructPanel(Panel):
         r2.addWidget(self.device)
         r2.addWidget(self.refine)
         r2.addWidget(self.noise)
+        r2.addWidget(self.prefer_isotropic)
         r2.addStretch(1)
         r2.addWidget(self.start_button)
         r2.addWidget(self.cancel_button)
@@ -244,14 +254,15 @@ class ReconstructPanel(Panel):
         self.cancel_button.setEnabled(True)
         self.mark(StepState.RUNNING, "decoding and fitting")
         refine, noise = self.refine.isChecked(), self.noise.value() / 100.0
+        isotropic_test = self.prefer_isotropic.isChecked()
         settings = self.ctx.settings
         settings.set("cluster_address", self.cluster_edit.text().strip())
         cluster = {k: settings.get(f"cluster_{k}") for k in ("address", "tls_ca_file", "tls_cert", "tls_key")}
         self.dashboard.setText("")
-        log.info("reconstructing %s into %s on %s (refine %s, noise %g, cluster %s)", folder, out, device,
-                 refine, noise, cluster["address"] or "none")
+        log.info("reconstructing %s into %s on %s (refine %s, noise %g, isotropy test %s, cluster %s)",
+                 folder, out, device, refine, noise, isotropic_test, cluster["address"] or "none")
         self.worker = self.ctx.run("reconstruct", reconstruct_job, folder, out, device, refine, noise,
-                                   cluster,
+                                   cluster, isotropic_test,
                                    on_yield=self._progress, on_return=self._done,
                                    on_cancel=lambda: self._stopped("cancelled — Reconstruct continues"),
                                    on_error=lambda _e: self._stopped("failed — see the message above"),
