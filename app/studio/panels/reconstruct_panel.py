@@ -177,8 +177,8 @@ class ReconstructPanel(Panel):
         r.addWidget(self.out_edit, 2)
         r.addWidget(QLabel("cluster"))  # beside the folder: the settings row must fit 1024 px
         r.addWidget(self.cluster_edit, 1)
+        r.addWidget(self.device)  # where it runs, beside the cluster (the second row is full at 1024 px)
         r2 = QHBoxLayout()  # a second row: one row of all the settings needs ~830 px
-        r2.addWidget(self.device)
         r2.addWidget(self.refine)
         r2.addWidget(self.noise)
         r2.addWidget(self.prefer_isotropic)
