@@ -36,3 +36,14 @@ def test_noise_free_measurements_keep_the_truth_and_noise_moves_the_lobe() -> No
 def test_models_of_different_rigs_are_refused() -> None:
     with pytest.raises(LumistageError, match="different rigs"):
         identifiability(["mini-16", "kang2018-32"], ["checker-red"], [0.0], points=2, log=lambda s: None)
+
+
+def test_the_isotropy_test_row_keeps_an_isotropic_lobe_isotropic() -> None:
+    """``isotropic_test``: a third row per model, refined as the reconstruction refines; at 2 %
+    noise an isotropic truth stays isotropic there, where the plain refinement stretches it."""
+    rows = identifiability(["mini-16"], ["0.3:0.6:0.1:0.1"], [0.02], points=12, olat=False,
+                           log=lambda s: None, isotropic_test=True)
+    by = {r["stop"]: r for r in rows}
+    assert set(by) == {"stop 1 %", "converged", "stop 1 % + test"}
+    assert by["stop 1 % + test"]["isotropic_share"] >= 0.75
+    assert by["converged"]["isotropic_share"] == 0.0

@@ -71,6 +71,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     li.add_argument("--points", type=int, default=48, help="points per material (default 48)")
     li.add_argument("--seed", type=int, default=0, help="positions and noise seed")
     li.add_argument("--no-olat", dest="olat", action="store_false", help="skip the OLAT fit")
+    li.add_argument("--isotropic-test", action="store_true",
+                    help="also refine with the reconstruction's isotropy test (stop \"stop 1 %% + test\")")
     li.add_argument("--json", action="store_true", help="print the rows as JSON")
     li.set_defaults(func=run_lobe_identifiability)
     c = sub.add_parser("confidence-calibration", help="predicted uncertainty against actual error (virtual)",
@@ -95,7 +97,8 @@ def run_lobe_identifiability(args: argparse.Namespace) -> int:
         raise LumistageError(f"--noise: expected comma-separated numbers, got {args.noise!r}") from None
     materials = [m for m in args.material.split(",") if m.strip()]
     rows = identifiability([m for m in args.model.split(",") if m.strip()], materials, noises,
-                           args.points, args.seed, args.olat, log=lambda s: print(s, flush=True))
+                           args.points, args.seed, args.olat, log=lambda s: print(s, flush=True),
+                           isotropic_test=args.isotropic_test)
     if args.json:
         print_json(rows)
     return 0

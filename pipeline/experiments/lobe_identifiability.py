@@ -89,6 +89,7 @@ def _scores(rig_t, truth: dict[str, torch.Tensor], lumitexel: torch.Tensor, fit)
             "alpha_larger_median": float(np.median(pair_fit[:, 1])),
             "alpha_smaller_median": float(np.median(pair_fit[:, 0])),
             "rho_s_median": float(np.median(fit.rho_s.mean(axis=1))),
+            "isotropic_share": float(np.mean(fit.alpha_x == fit.alpha_y)),
             "lumitexel_rel_error_median": float(np.median(err)),
             "lumitexel_rel_error_p90": float(np.quantile(err, 0.9))}
 
@@ -106,9 +107,12 @@ def _fit_at_truth(truth: dict[str, torch.Tensor]):
 
 
 def identifiability(models: Sequence[str], materials: Sequence[str], noises: Sequence[float],
-                    points: int = 48, seed: int = 0, olat: bool = True, log: Log = print
-                    ) -> list[dict[str, object]]:
-    """One row per (patterns, material, noise, stop): the fit's scores (``_scores``)."""
+                    points: int = 48, seed: int = 0, olat: bool = True, log: Log = print,
+                    isotropic_test: bool = False) -> list[dict[str, object]]:
+    """One row per (patterns, material, noise, stop): the fit's scores (``_scores``).
+
+    ``isotropic_test``: a third refinement per model, stopped at 1 % with the reconstruction's
+    isotropy test (pipeline.fit.refine.ISOTROPIC_TEST_CHI2), stop "stop 1 % + test"."""
     from pipeline.fit import fit_lumitexels
     from pipeline.fit.refine import DEFAULT_NOISE, refine_with_measurements
     from pipeline.ldae.modelio import load_model, rig_of_model
@@ -136,6 +140,7 @@ def identifiability(models: Sequence[str], materials: Sequence[str], noises: Seq
             f"{scores['alpha_smaller_median']:.3f})  lumitexel error "
             f"{100 * scores['lumitexel_rel_error_median']:5.1f} % "
             f"(p90 {100 * scores['lumitexel_rel_error_p90']:5.1f} %)  ρs {scores['rho_s_median']:.3f}"
+            f"  isotropic {100 * scores['isotropic_share']:.0f} %"
             + (f"  grey residual at the truth {100 * scores['grey_residual_at_truth_median']:.2f} %"
                if "grey_residual_at_truth_median" in scores else ""))
 
@@ -157,11 +162,15 @@ def identifiability(models: Sequence[str], materials: Sequence[str], noises: Seq
                 grey = measured.mean(axis=1)
                 at_truth = float(np.median(np.linalg.norm(grey - clean[:, 0].numpy(), axis=1)
                                            / np.maximum(np.linalg.norm(grey, axis=1), 1e-30)))
-                # the reconstruction's stop (its default noise level) and no stop at all
-                for stop_name, stop in (("stop 1 %", DEFAULT_NOISE), ("converged", 0.0)):
+                # the reconstruction's stop (its default noise level) and no stop at all; and with
+                # the isotropy test, as the reconstruction refines
+                runs = [("stop 1 %", DEFAULT_NOISE, False), ("converged", 0.0, False)]
+                if isotropic_test:
+                    runs.append(("stop 1 % + test", DEFAULT_NOISE, True))
+                for stop_name, stop, test in runs:
                     fit = refine_with_measurements(rig, _fit_at_truth(truth), measured, patterns,
                                                    truth["position"].numpy(), noise=stop, restarts=False,
-                                                   isotropic_test=False)
+                                                   isotropic_test=test)
                     add(model_name, material_name, noise, stop_name,
                         {**_scores(rig_t, truth, m, fit), "grey_residual_at_truth_median": at_truth})
             if olat:
