@@ -224,7 +224,7 @@ def test_a_metered_studio_preview_stops_down_as_the_capture_would(mini_rig, samp
     the pattern it shows, so it shows the highlight unclipped; unmetered, it keeps the lens as it is."""
     pytest.importorskip("PySide6")
     from app.studio.panels.capture_panel import preview_job
-    from pipeline.acquisition.geometry import SampleRegion, pixel_positions
+    from pipeline.acquisition.geometry import pixel_positions
 
     hot = rigs(gain=HOT_GAIN, f_number=32.0)
     lit = np.full(mini_rig.num_leds, 255, np.uint8)
@@ -232,9 +232,7 @@ def test_a_metered_studio_preview_stops_down_as_the_capture_would(mini_rig, samp
                                           mini_rig.sample_region)
     assert stop.start_f_number == 4.0 and 4.0 < stop.f_number < 32.0 and stop.clipped_images == 0
     assert hot.camera.f_number == stop.f_number
-    r = mini_rig.sample_region
-    _, valid = pixel_positions(hot.camera.model, hot.camera.width, hot.camera.height,
-                               SampleRegion(r.center, r.size))
+    _, valid = pixel_positions(hot.camera.model, hot.camera.width, hot.camera.height, mini_rig.sample_region)
     assert exposure_s >= floor_exposure(hot.camera, 1 / 4000)
     assert not np.any(frame[valid] >= 4095 * 0.97)
     # the same pattern one stop wider open clips at the floor: the choice was needed

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.acquisition.camera import ApertureControl, Camera
+from pipeline.acquisition.geometry import SampleRegion, pixel_positions
 from pipeline.acquisition.hdr import BracketSettings, whole_periods
 from pipeline.errors import FileFormatError, LumistageError
 
@@ -105,6 +106,20 @@ def choose_aperture(camera: Camera, show: Callable[[int], None], images: Iterabl
         lens.set_f_number(stops[k])
         still = clipped(sorted(still))
     return ApertureChoice(stops[k], start, shortest_s, len(still), max(still.values(), default=0))
+
+
+def choose_aperture_for_lit(camera: Camera, region: SampleRegion | None,
+                            period_s: float | None) -> ApertureChoice | None:
+    """What ``choose_aperture`` chooses for what the LEDs show now (a preview's one pattern), at the
+    floor exposure, over the sample pixels of ``region`` (the rig's sample region; None: the
+    default one) as ``camera.model`` sees them; None for a camera whose aperture the program does
+    not set."""
+    if not has_aperture(camera):
+        return None
+    lens: Any = camera
+    _, valid = pixel_positions(lens.model, camera.width, camera.height, region)
+    return choose_aperture(camera, lambda _index: None, [0], valid, floor_exposure(camera, period_s),
+                           BracketSettings(base_exposure_s=1.0).saturation_counts)
 
 
 def restore_aperture(camera: Camera, recorded: Any, where: str) -> None:

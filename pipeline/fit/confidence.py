@@ -129,13 +129,19 @@ def _compiled_jtj(geo: PointGeometry, fit: FitResult, sl: slice, y: torch.Tensor
     return torch.from_numpy(jtj), torch.from_numpy(cost)
 
 
+def measurement_variance(cost: torch.Tensor, y: torch.Tensor, noise: float) -> torch.Tensor:
+    """σ² per measurement of each point (n,): the larger of the noise level's, (noise ‖y‖)² / k,
+    and the residual's own estimate, cost / (k − 7), so a point that does not fit down to the
+    noise level is not credited with it (also the refinement's isotropy test's variance)."""
+    k = y.shape[1]
+    yy = torch.sum(y * y, dim=-1)
+    return torch.maximum(noise * noise * yy / k, cost / max(k - NUM_PARAMS, 1))
+
+
 def _covariance(jtj: torch.Tensor, cost: torch.Tensor, y: torch.Tensor, noise: float) -> torch.Tensor:
     """σ² (JᵀJ)⁻¹ (n, 7, 7) float64, σ² as the module says."""
     jtj = jtj.to(torch.float64).cpu()
-    cost = cost.to(torch.float64).cpu()
-    k = y.shape[1]
-    yy = torch.sum(y.to(torch.float64).cpu() ** 2, dim=-1)
-    sigma2 = torch.maximum(noise * noise * yy / k, cost / max(k - NUM_PARAMS, 1))
+    sigma2 = measurement_variance(cost.to(torch.float64).cpu(), y.to(torch.float64).cpu(), noise)
     # a tiny ridge keeps an unconstrained direction finite (then capped) instead of singular
     ridge = 1e-12 * torch.clamp(torch.diagonal(jtj, dim1=1, dim2=2).mean(-1), min=1e-300)
     eye = torch.eye(NUM_PARAMS, dtype=torch.float64, device=jtj.device)

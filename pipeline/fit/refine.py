@@ -23,6 +23,7 @@ from dataclasses import replace
 import numpy as np
 import torch
 
+from pipeline.fit.confidence import measurement_variance
 from pipeline.fit.engines import FitEngine, select_engine
 from pipeline.fit.fitter import FitResult, canonical, check_positions
 from pipeline.fit.flags import FitFlags
@@ -221,12 +222,11 @@ def _prefer_isotropic(geo: PointGeometry, grey: torch.Tensor, state: LmState, pr
     roughness) unless the anisotropic one is significantly better: by more than
     ISOTROPIC_TEST_CHI2 noise variances, the variance per measurement being the larger of the
     noise level's (settings.good_enough, relative) and the anisotropic residual's own
-    estimate (as pipeline.fit.confidence takes it). Starts beyond ISOTROPIC_SCREEN are not refined."""
-    k = grey.shape[1]
+    estimate (pipeline.fit.confidence.measurement_variance). Starts beyond ISOTROPIC_SCREEN are not
+    refined."""
     alpha = torch.exp(0.5 * (state.log_ax + state.log_ay))
     start = initial_state(geo, grey, state.frame.clone(), alpha, alpha.clone(), proj, engine=engine)
-    yy = torch.sum(grey * grey, dim=-1)
-    variance = torch.maximum(settings.good_enough ** 2 * yy / k, state.cost / max(k - 7, 1))
+    variance = measurement_variance(state.cost, grey, settings.good_enough)
     near = torch.nonzero(start.cost <= state.cost + ISOTROPIC_SCREEN * variance).flatten()
     if near.numel() == 0:
         return state

@@ -32,7 +32,7 @@ from PySide6.QtWidgets import (
 
 from app.studio.panels.base import Panel, ProgressWithEta
 from app.studio.panels.device_picker import DevicePicker, camera_entries
-from app.studio.parts import need, need_attr
+from app.studio.parts import need_attr
 from app.studio.session_state import Step, StepState
 from widgets._qimage import linear_to_srgb8, rgb_to_qimage
 from widgets.histogram_view import HistogramView
@@ -156,28 +156,14 @@ def preview_job(_token, camera, client, pattern: np.ndarray | None, exposure_s: 
         choice = None
         if meter:
             period = 1.0 / info.pwm_hz if info.pwm_hz else None
-            choice = _preview_stop(camera, region, period)
+            choose = need_attr("pipeline.acquisition.aperture", "choose_aperture_for_lit", "Preview")
+            choice = choose(camera, region, period)
             meter_exposure = need_attr("pipeline.acquisition.hdr", "meter_exposure", "Preview")
             exposure_s = meter_exposure(camera, None, period_s=period)
         frame = camera.capture(exposure_s)
     finally:
         client.all_off()
     return frame, exposure_s, choice
-
-
-def _preview_stop(camera, region, period_s: float | None):
-    """The capture's stop choice for what is lit now (pipeline.acquisition.aperture), or None for a
-    camera whose aperture the program does not set."""
-    stops = need("pipeline.acquisition.aperture", "Preview")
-    if not stops.has_aperture(camera):
-        return None
-    geometry = need("pipeline.acquisition.geometry", "Preview")
-    bracket = need_attr("pipeline.acquisition.hdr", "BracketSettings", "Preview")
-    area = None if region is None else geometry.SampleRegion(region.center, region.size)
-    _, valid = geometry.pixel_positions(camera.model, camera.width, camera.height, area)
-    floor = stops.floor_exposure(camera, period_s)
-    return stops.choose_aperture(camera, lambda _index: None, [0], valid, floor,
-                                 bracket(base_exposure_s=1.0).saturation_counts)
 
 
 class _TokenBridge:
